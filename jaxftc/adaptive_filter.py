@@ -1,0 +1,156 @@
+"""NLGA adaptive filter: least squares with forgetting factor (paper Eq. 11-12, MODEL.md).
+
+Continuous-time filter, for the decoupled output ``y = xbar`` with ``dy/dt = M1 f + M2``::
+
+    d/dt M1f = -lam M1f + M1      d/dt M2f = -lam M2f + M2      d/dt yf = -lam yf + y
+    N^2 = 1 + M1f^2,   eps = (y - M1f fhat - M2f - lam yf) / N^2
+    d/dt P    = beta P - P^2 M1f^2 / N^2,   P(0) = P0 > 0,   optionally P <= P_max
+    d/dt fhat = P eps M1f,                 fhat(0) = 0
+
+Discretisation at the sample time ``T`` (inputs held over the sample, zero-order hold): every
+equation is integrated exactly over the sample with its coefficients frozen at the sample's
+start: the low-pass filters and the logistic ``P`` equation have closed forms, and ``fhat`` is
+linear in itself with rate ``k = P M1f^2 / N^2``. This is unconditionally stable in ``beta``,
+``lam`` and ``T``, so gradient-based tuning can explore large gains without the filter blowing up.
+
+The component is an optax-style pair of pure functions, :func:`init` and :func:`update`, over a
+:class:`FilterState`; :func:`run` applies it to a recorded stream.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+
+class FilterParams(NamedTuple):
+    """Design gains of the adaptive filter."""
+
+    forgetting_factor: Array  # beta > 0, 1/s
+    bandwidth: Array  # lam > 0, rad/s (low-pass filters 1/(s + lam))
+    initial_covariance: Array  # P0 > 0
+    max_covariance: Array  # P_max; inf = no bound
+
+
+class FilterState(NamedTuple):
+    """Filter state after a sample: filtered regressors, covariance and fault estimate."""
+
+    m1_filtered: Array
+    m2_filtered: Array
+    output_filtered: Array
+    covariance: Array
+    fault_estimate: Array  # fhat; the friction estimate is -fhat
+
+
+class FilterCoefficients(NamedTuple):
+    """Per-sample constants of the discretised filter (computed once per rollout)."""
+
+    bandwidth: Array
+    decay: Array  # exp(-lam T)
+    gain: Array  # (1 - exp(-lam T)) / lam
+    growth: Array  # exp(beta T)
+    growth_integral: Array  # (exp(beta T) - 1) / beta
+    sample_time: Array
+    max_covariance: Array
+
+
+def discretize(params: FilterParams, sample_time: Array) -> FilterCoefficients:
+    """Constants of the exact-over-a-sample discretisation at sample time ``T`` (s)."""
+    lam, beta = params.bandwidth, params.forgetting_factor
+    decay = jnp.exp(-lam * sample_time)
+    return FilterCoefficients(
+        bandwidth=lam,
+        decay=decay,
+        gain=-jnp.expm1(-lam * sample_time) / lam,
+        growth=jnp.exp(beta * sample_time),
+        growth_integral=jnp.expm1(beta * sample_time) / beta,
+        sample_time=jnp.asarray(sample_time, decay.dtype),
+        max_covariance=jnp.asarray(params.max_covariance, decay.dtype),
+    )
+
+
+def init(params: FilterParams) -> FilterState:
+    """Initial state: filters at rest, ``P = P0``, ``fhat = 0``."""
+    p0 = jnp.asarray(params.initial_covariance)
+    zero = jnp.zeros_like(p0)
+    return FilterState(zero, zero, zero, p0, zero)
+
+
+def _one_minus_exp_over(z: Array) -> Array:
+    """``(1 - exp(-z)) / z`` for ``z >= 0``, smooth through ``z = 0``."""
+    small = z < 1e-4
+    safe = jnp.where(small, 1.0, z)
+    return jnp.where(small, 1.0 - 0.5 * z + z * z / 6.0, -jnp.expm1(-safe) / safe)
+
+
+def update(
+    state: FilterState, output: Array, m1: Array, m2: Array, coeffs: FilterCoefficients
+) -> FilterState:
+    """Advance the filter over one sample.
+
+    Args:
+        state: state at the start of the sample.
+        output: measured decoupled output ``y`` at the sample (paper Eq. 13), m/s.
+        m1: ``M1`` at the sample (paper Eq. 14).
+        m2: ``M2`` at the sample, with the input applied over it (paper Eq. 15).
+        coeffs: from :func:`discretize`.
+
+    Returns:
+        The state at the next sample.
+    """
+    m1f, m2f, yf, cov, fhat = state
+    n2 = 1.0 + m1f**2
+    eps = (output - m1f * fhat - m2f - coeffs.bandwidth * yf) / n2
+    rate = cov * m1f**2 / n2
+    fhat_next = fhat + coeffs.sample_time * _one_minus_exp_over(rate * coeffs.sample_time) * (
+        cov * eps * m1f
+    )
+    cov_next = cov * coeffs.growth / (1.0 + (m1f**2 / n2) * cov * coeffs.growth_integral)
+    cov_next = jnp.minimum(cov_next, coeffs.max_covariance)
+    return FilterState(
+        coeffs.decay * m1f + coeffs.gain * m1,
+        coeffs.decay * m2f + coeffs.gain * m2,
+        coeffs.decay * yf + coeffs.gain * output,
+        cov_next,
+        fhat_next,
+    )
+
+
+def friction_estimate(state: FilterState) -> Array:
+    """Friction force estimate ``F_hat = -fhat`` (N)."""
+    return -state.fault_estimate
+
+
+def run(
+    params: FilterParams,
+    output: Array,
+    m1: Array,
+    m2: Array,
+    sample_time: float | Array,
+    state: FilterState | None = None,
+) -> tuple[Array, FilterState]:
+    """Run the filter over a recorded stream, on its own.
+
+    Args:
+        params: filter gains.
+        output, m1, m2: streams of ``y``, ``M1``, ``M2``, shape ``(n_samples,)``.
+        sample_time: ``T``, s.
+        state: initial state; default :func:`init`.
+
+    Returns:
+        ``(friction_estimates, final_state)``: the estimate in force *before* each sample's
+        update (what a controller at that sample uses), shape ``(n_samples,)``; and the state
+        after the last sample.
+    """
+    coeffs = discretize(params, jnp.asarray(sample_time, jnp.asarray(output).dtype))
+    state = init(params) if state is None else state
+
+    def step(s, inputs):
+        y, a, b = inputs
+        return update(s, y, a, b, coeffs), friction_estimate(s)
+
+    final, estimates = jax.lax.scan(step, state, (output, m1, m2))
+    return estimates, final

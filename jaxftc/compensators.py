@@ -1,0 +1,53 @@
+"""Friction compensators added to the LQR action: ``u = u_LQR + F_comp`` once switched on.
+
+- ``none``: no compensation.
+- ``nlga``: the adaptive filter's estimate ``F_hat = -fhat`` (paper Sec. 3).
+- ``model``: paper Eq. 17, ``Fc sign(v_f) + Fv v_f``, on the measured cart velocity low-pass
+  filtered by ``lam/(s + lam)`` (paper Sec. 4); ``Fc, Fv`` may differ from the plant's
+  (a stale model).
+- ``oracle``: the true friction force at the sample, an upper bound for comparisons.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from .friction import smooth_sign
+
+KINDS = ("none", "nlga", "model", "oracle")
+
+
+class ModelCompensatorParams(NamedTuple):
+    coulomb: Array  # Fc of the model, N
+    viscous: Array  # Fv of the model, N s/m
+    bandwidth: Array  # velocity low-pass bandwidth, rad/s
+    smoothing: Array  # eps of sign(v) -> tanh(v/eps); 0 = exact
+
+
+def model_velocity_update(
+    filtered: Array, measured: Array, p: ModelCompensatorParams, sample_time: Array
+) -> Array:
+    """One sample of the unity-gain low-pass ``lam/(s+lam)`` (exact for a held input)."""
+    decay = jnp.exp(-p.bandwidth * sample_time)
+    return decay * filtered + (1.0 - decay) * measured
+
+
+def model_friction(filtered_velocity: Array, p: ModelCompensatorParams) -> Array:
+    """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N."""
+    return p.coulomb * smooth_sign(filtered_velocity, p.smoothing) + p.viscous * filtered_velocity
+
+
+def select(kind: str, nlga: Array, model: Array, oracle: Array) -> Array:
+    """The compensating force of compensator ``kind`` (static)."""
+    if kind == "none":
+        return jnp.zeros_like(nlga)
+    if kind == "nlga":
+        return nlga
+    if kind == "model":
+        return model
+    if kind == "oracle":
+        return oracle
+    raise ValueError(f"compensator {kind!r} is not one of {', '.join(KINDS)}")

@@ -1,0 +1,87 @@
+"""Run metrics, accumulated inside the rollout's scan (no trajectory needs to be stored).
+
+All window metrics are over ``window_start <= t < window_stop`` (the scenario's ``[metrics]``;
+by default the compensated part ``[switch_on, duration)``). ``tracking_rmse_before`` is over
+``t < switch_on`` (NaN when that is empty).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+
+class Metrics(NamedTuple):
+    """Standard metrics of one run (scalars; batched under ``vmap``)."""
+
+    tracking_rmse: Array  # RMS of (cart position - reference) over the window, m
+    tracking_rmse_before: Array  # the same before the switch-on, m
+    friction_estimate_rmse: Array  # RMS of (NLGA estimate - true friction) over the window, N
+    model_friction_estimate_rmse: Array  # RMS of (model-based estimate - true friction), N
+    max_abs_angle: Array  # max |pole angle| over the window, rad
+    control_effort: Array  # RMS of u over the window, N
+    max_abs_angle_run: Array  # max |pole angle| over the whole run, rad
+    diverged: Array  # bool: |angle| or |position| passed the scenario's limits
+    nonfinite: Array  # bool: the state became NaN/inf
+
+
+class Accumulator(NamedTuple):
+    n: Array
+    tracking_sq: Array
+    n_before: Array
+    tracking_sq_before: Array
+    estimate_sq: Array
+    model_estimate_sq: Array
+    max_abs_angle: Array
+    control_sq: Array
+    max_abs_angle_run: Array
+
+
+def accumulator(dtype) -> Accumulator:
+    z = jnp.zeros((), dtype)
+    return Accumulator(z, z, z, z, z, z, z, z, z)
+
+
+def accumulate(
+    acc: Accumulator,
+    *,
+    in_window,
+    before,
+    tracking_error,
+    estimate_error,
+    model_estimate_error,
+    angle,
+    control,
+) -> Accumulator:
+    w = in_window.astype(acc.n.dtype)
+    b = before.astype(acc.n.dtype)
+    abs_angle = jnp.abs(angle)
+    return Accumulator(
+        n=acc.n + w,
+        tracking_sq=acc.tracking_sq + w * tracking_error**2,
+        n_before=acc.n_before + b,
+        tracking_sq_before=acc.tracking_sq_before + b * tracking_error**2,
+        estimate_sq=acc.estimate_sq + w * estimate_error**2,
+        model_estimate_sq=acc.model_estimate_sq + w * model_estimate_error**2,
+        max_abs_angle=jnp.maximum(acc.max_abs_angle, jnp.where(in_window, abs_angle, 0.0)),
+        control_sq=acc.control_sq + w * control**2,
+        max_abs_angle_run=jnp.maximum(acc.max_abs_angle_run, abs_angle),
+    )
+
+
+def finalize(acc: Accumulator, diverged: Array, nonfinite: Array) -> Metrics:
+    n = jnp.maximum(acc.n, 1.0)
+    nb = jnp.where(acc.n_before > 0, acc.n_before, jnp.nan)
+    return Metrics(
+        tracking_rmse=jnp.sqrt(acc.tracking_sq / n),
+        tracking_rmse_before=jnp.sqrt(acc.tracking_sq_before / nb),
+        friction_estimate_rmse=jnp.sqrt(acc.estimate_sq / n),
+        model_friction_estimate_rmse=jnp.sqrt(acc.model_estimate_sq / n),
+        max_abs_angle=acc.max_abs_angle,
+        control_effort=jnp.sqrt(acc.control_sq / n),
+        max_abs_angle_run=acc.max_abs_angle_run,
+        diverged=diverged,
+        nonfinite=nonfinite,
+    )

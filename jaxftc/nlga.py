@@ -1,0 +1,150 @@
+"""Generic NLGA design of a disturbance-decoupled scalar output (paper Sec. 3, Eq. 10-15).
+
+Given an input-affine system ``dx/dt = n(x) + g(x) u + l(x) f + p_d(x) d`` and a candidate
+output ``xbar(x)``, differentiating along the dynamics gives::
+
+    d xbar/dt = M1(x) f + M2(x, u) + L_{p_d} xbar(x) d,
+    M1 = L_l xbar,    M2 = L_n xbar + (L_g xbar) u,
+
+where ``L_v xbar = (d xbar/dx) v`` is the Lie derivative. The output is usable by the adaptive
+filter when it is decoupled from the disturbance (``L_{p_d} xbar = 0``) and the fault is
+detectable in it (``L_l xbar != 0``). :func:`design` derives ``M1`` and ``M2`` by automatic
+differentiation (``jax.jvp``) and checks both conditions on sample states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+VectorField = Callable[[Array, Any], Array]
+ScalarMap = Callable[[Array, Any], Array]
+
+
+class DesignError(ValueError):
+    """The candidate output is not decoupled from the disturbance, or the fault is not visible."""
+
+
+@dataclass(frozen=True)
+class InputAffineSystem:
+    """Vector fields ``n, g, l, p_d`` of paper Eq. 3, each ``f(x, params) -> (n_x,)``."""
+
+    drift: VectorField
+    input_field: VectorField
+    fault_field: VectorField
+    disturbance_field: VectorField
+
+
+def lie_derivative(h: ScalarMap, v: VectorField, x: Array, params: Any) -> Array:
+    """``L_v h(x) = (dh/dx)(x) v(x)``, by one forward-mode product."""
+    return jax.jvp(lambda z: h(z, params), (x,), (v(x, params),))[1]
+
+
+@dataclass(frozen=True)
+class DecoupledOutput:
+    """A checked NLGA design: the output ``xbar`` and its ``M1``, ``M2`` (paper Eq. 10, 14, 15)."""
+
+    system: InputAffineSystem
+    output: ScalarMap
+
+    def m1(self, x: Array, params: Any) -> Array:
+        """``M1(x) = L_l xbar`` (paper Eq. 14)."""
+        return lie_derivative(self.output, self.system.fault_field, x, params)
+
+    def m2(self, x: Array, u: Array, params: Any) -> Array:
+        """``M2(x, u) = L_n xbar + (L_g xbar) u`` (paper Eq. 15)."""
+        return (
+            lie_derivative(self.output, self.system.drift, x, params)
+            + lie_derivative(self.output, self.system.input_field, x, params) * u
+        )
+
+    def disturbance_gain(self, x: Array, params: Any) -> Array:
+        """``L_{p_d} xbar``: zero for a decoupled design."""
+        return lie_derivative(self.output, self.system.disturbance_field, x, params)
+
+
+def design(
+    system: InputAffineSystem,
+    output: ScalarMap,
+    params: Any,
+    sample_states: Array,
+    rtol: float = 1e-6,
+) -> DecoupledOutput:
+    """Derive ``M1``, ``M2`` for ``output`` and check decoupling and detectability.
+
+    Args:
+        system: the input-affine model.
+        output: candidate decoupled output ``xbar(x, params) -> ()``.
+        params: model parameters (the nominal ones the filter will use).
+        sample_states: states to check the conditions on, shape ``(k, n_x)``.
+        rtol: a condition holds when ``|L_{p_d} xbar| <= rtol * |dxbar/dx| |p_d|`` (decoupling)
+            and ``|L_l xbar| > rtol * |dxbar/dx| |l|`` (detectability) at every sample.
+
+    Returns:
+        The design, with ``m1``/``m2`` ready for use inside ``jit``/``vmap``/``grad``.
+
+    Raises:
+        DesignError: naming the first sample state where a condition fails.
+    """
+    out = DecoupledOutput(system, output)
+    xs = jnp.asarray(sample_states)
+    grad = jax.vmap(jax.grad(lambda x: output(x, params)))(xs)
+    pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
+    lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
+    gain_d = np.asarray(jax.vmap(lambda x: out.disturbance_gain(x, params))(xs))
+    gain_f = np.asarray(jax.vmap(lambda x: out.m1(x, params))(xs))
+    scale_d = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(pd, axis=-1))
+    scale_f = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(lf, axis=-1))
+    bad = np.flatnonzero(~(np.abs(gain_d) <= rtol * scale_d + 1e-300))
+    if bad.size:
+        i = int(bad[0])
+        raise DesignError(
+            f"output is not decoupled from the disturbance: L_pd xbar = {gain_d[i]:.3g} "
+            f"at x = {np.asarray(xs[i]).tolist()} (allowed: |L_pd xbar| <= {rtol:g} x scale)"
+        )
+    bad = np.flatnonzero(~(np.abs(gain_f) > rtol * scale_f))
+    if bad.size:
+        i = int(bad[0])
+        raise DesignError(
+            f"fault is not detectable in the output: L_l xbar = {gain_f[i]:.3g} "
+            f"at x = {np.asarray(xs[i]).tolist()} (needs L_l xbar != 0)"
+        )
+    return out
+
+
+def cart_pole_system() -> InputAffineSystem:
+    """The cart-pole of :mod:`jaxftc.plant` as an :class:`InputAffineSystem`."""
+    from . import plant
+
+    return InputAffineSystem(
+        plant.drift, plant.input_field, plant.fault_field, plant.disturbance_field
+    )
+
+
+def cart_pole_design(params: Any, sample_states: Array | None = None) -> DecoupledOutput:
+    """Checked design for the cart-pole with the output of paper Eq. 13.
+
+    Args:
+        params: nominal :class:`jaxftc.plant.CartPoleParams`.
+        sample_states: states to check on; default 64 states drawn over
+            ``|x1| <= 1, |x2| <= 2, |x3| <= 1.4, |x4| <= 5``.
+    """
+    from . import plant
+
+    if sample_states is None:
+        rng = np.random.default_rng(0)
+        sample_states = rng.uniform(-1, 1, (64, 4)) * np.array([1.0, 2.0, 1.4, 5.0])
+    dtype = jnp.asarray(params.cart_mass).dtype
+    return design(
+        cart_pole_system(),
+        plant.horizontal_momentum_velocity,
+        params,
+        jnp.asarray(sample_states, dtype),
+        rtol=float(jnp.finfo(dtype).eps) * 64,
+    )

@@ -1,0 +1,315 @@
+"""The closed loop of paper Fig. 2 as one pure function: plant + friction + NLGA filter + LQR +
+compensator, sampled-data, rolled out with ``lax.scan``.
+
+:func:`build` turns a validated :class:`~jaxftc.scenario.Scenario` into a :class:`ClosedLoop`
+pytree: its leaves are every float of the scenario (plant and nominal parameters, friction,
+filter gains, LQR gain, noise levels, ...) and its static part is what changes shapes or code
+paths (model choices, number of steps, substeps). :func:`rollout` ``(loop, key)`` is pure: it
+compiles once per static part, ``vmap``s over keys and over any leaf, and is differentiable with
+respect to every leaf (use ``friction.smoothing > 0`` for gradients through the friction).
+
+Timing, per sample ``k`` (``t_k = k T``): measure ``x_k + noise``; ``u_k = -K (x_meas - x_ref)
++ F_comp`` with the filter's estimate from the samples before ``k``; update the filter with
+``(y_k, M1_k, M2(x_meas, u_k))``; integrate the plant over ``[t_k, t_k + T]`` by RK4 with
+``u_k`` and the pivot torque ``d_k`` held.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import adaptive_filter as af
+from . import compensators, friction, lqr, nlga, plant, reference
+from .metrics import Metrics, accumulate, accumulator, finalize
+from .scenario import Scenario, ScenarioError
+
+
+class LoopParams(NamedTuple):
+    """Every float of a closed-loop scenario (the leaves of :class:`ClosedLoop`)."""
+
+    plant: plant.CartPoleParams  # the simulated plant
+    nominal: plant.CartPoleParams  # the model used by the filter
+    friction: friction.FrictionParams
+    filter: af.FilterParams
+    gain: Array  # LQR gain K, (4,)
+    model_compensator: compensators.ModelCompensatorParams
+    switch_on: Array  # s
+    reference: reference.ReferenceParams
+    noise_std: Array  # (4,)
+    disturbance_std: Array
+    initial_state: Array  # (4,)
+    sample_time: Array  # s
+    window_start: Array  # s
+    window_stop: Array  # s
+    divergence_angle: Array  # rad
+    divergence_position: Array  # m
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Static part of a closed loop: selects code paths and shapes."""
+
+    friction_model: str
+    compensator: str
+    reference: str
+    n_steps: int
+    substeps: int
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["config"])
+@dataclass(frozen=True)
+class ClosedLoop:
+    """A built scenario: ``config`` (static) and ``params`` (pytree leaves)."""
+
+    config: LoopConfig
+    params: LoopParams
+
+    def replace(self, **changes) -> ClosedLoop:
+        """Copy with some :class:`LoopParams` fields replaced (works on traced values)."""
+        return ClosedLoop(self.config, self.params._replace(**changes))
+
+    def with_config(self, **changes) -> ClosedLoop:
+        return ClosedLoop(dataclasses.replace(self.config, **changes), self.params)
+
+
+class Trajectory(NamedTuple):
+    """Sampled trajectory, leading axis = sample ``k`` (``n_steps``)."""
+
+    time: Array  # (n,) s
+    state: Array  # (n, 4) true state at t_k
+    measured_state: Array  # (n, 4)
+    reference: Array  # (n,) cart position reference, m
+    control: Array  # (n,) applied u, N
+    friction: Array  # (n,) true friction force at t_k, N
+    friction_estimate: Array  # (n,) NLGA estimate F_hat used at t_k, N
+    model_friction_estimate: Array  # (n,) model-based estimate at t_k, N
+    compensation: Array  # (n,) force actually added to u_LQR, N
+    disturbance: Array  # (n,) pivot torque over [t_k, t_k+T), N m
+    covariance: Array  # (n,) filter P at t_k
+
+
+CART_POLE_OUTPUT = nlga.DecoupledOutput(nlga.cart_pole_system(), plant.horizontal_momentum_velocity)
+
+
+def build(scenario: Scenario, dtype=None) -> ClosedLoop:
+    """Resolve a scenario into a :class:`ClosedLoop`.
+
+    Computes the LQR gain with ``control.lqr`` on the ``jax.jacfwd`` linearisation of the
+    nominal model, and checks the NLGA design (decoupling, detectability) on the nominal model.
+
+    Args:
+        scenario: validated scenario.
+        dtype: ``jnp.float32``/``jnp.float64``; default ``scenario.simulation.dtype``.
+            float64 needs ``jax.config.update("jax_enable_x64", True)`` first.
+    """
+    dtype = jnp.dtype(dtype or scenario.simulation.dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ScenarioError(
+            "simulation.dtype = 'float64': needs jax_enable_x64 "
+            "(jax.config.update('jax_enable_x64', True)) or dtype float32"
+        )
+    s = scenario
+
+    def a(v):
+        return jnp.asarray(np.asarray(v, np.float64), dtype)
+
+    def body(b):
+        return plant.CartPoleParams(a(b.cart_mass), a(b.pole_mass), a(b.pole_length), a(b.gravity))
+
+    nominal64 = plant.CartPoleParams(
+        s.nominal.cart_mass, s.nominal.pole_mass, s.nominal.pole_length, s.nominal.gravity
+    )
+    k, _ = lqr.gain(nominal64, s.controller.state_weight, s.controller.input_weight)
+    nlga.cart_pole_design(body(s.nominal))
+    fr, cp = s.friction, s.compensator
+    start, stop = s.window
+    params = LoopParams(
+        plant=body(s.plant),
+        nominal=body(s.nominal),
+        friction=friction.FrictionParams(
+            a(fr.coulomb),
+            a(fr.static),
+            a(fr.viscous),
+            a(fr.stribeck_velocity),
+            a(fr.smoothing),
+            a(fr.lugre_stiffness),
+            a(fr.lugre_damping),
+        ),
+        filter=af.FilterParams(
+            a(s.filter.forgetting_factor),
+            a(s.filter.bandwidth),
+            a(s.filter.initial_covariance),
+            a(s.filter.max_covariance),
+        ),
+        gain=a(k),
+        model_compensator=compensators.ModelCompensatorParams(
+            coulomb=a(fr.coulomb if cp.model_coulomb is None else cp.model_coulomb),
+            viscous=a(fr.viscous if cp.model_viscous is None else cp.model_viscous),
+            bandwidth=a(s.filter.bandwidth if cp.model_bandwidth is None else cp.model_bandwidth),
+            smoothing=a(fr.smoothing),
+        ),
+        switch_on=a(cp.switch_on),
+        reference=reference.ReferenceParams(
+            a(s.reference.amplitude), a(s.reference.period), a(s.reference.offset)
+        ),
+        noise_std=a(s.noise.state_std),
+        disturbance_std=a(s.disturbance.std),
+        initial_state=a(s.initial.state),
+        sample_time=a(s.simulation.sample_time),
+        window_start=a(start),
+        window_stop=a(stop),
+        divergence_angle=a(s.simulation.divergence_angle),
+        divergence_position=a(s.simulation.divergence_position),
+    )
+    config = LoopConfig(fr.model, cp.kind, s.reference.kind, s.n_steps, s.simulation.substeps)
+    return ClosedLoop(config, params)
+
+
+def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: Array, u: Array, d: Array) -> Array:
+    x, z = w[:4], w[4]
+    f = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
+    dz = friction.friction_state_rate(cfg.friction_model, x[1], z, p.friction)
+    return jnp.concatenate([plant.vector_field(x, u, f, d, p.plant), dz[None]])
+
+
+def rk4_step(rhs, w: Array, h: Array) -> Array:
+    """One classical Runge-Kutta step of ``dw/dt = rhs(w)``."""
+    k1 = rhs(w)
+    k2 = rhs(w + 0.5 * h * k1)
+    k3 = rhs(w + 0.5 * h * k2)
+    k4 = rhs(w + h * k3)
+    return w + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def integrate_plant(cfg: LoopConfig, p: LoopParams, w: Array, u: Array, d: Array) -> Array:
+    """Plant state and friction state ``w = [x, z]`` after one sample, ``cfg.substeps`` RK4."""
+    h = p.sample_time / cfg.substeps
+
+    def rhs(v):
+        return _plant_rhs(cfg, p, v, u, d)
+
+    if cfg.substeps <= 4:
+        for _ in range(cfg.substeps):
+            w = rk4_step(rhs, w, h)
+        return w
+    return jax.lax.fori_loop(0, cfg.substeps, lambda _, v: rk4_step(rhs, v, h), w)
+
+
+class _Carry(NamedTuple):
+    w: Array  # [x (4), z]
+    filter: af.FilterState
+    model_velocity: Array
+    acc: object
+    diverged: Array
+    nonfinite: Array
+
+
+def _simulate(loop: ClosedLoop, key: Array, record: bool):
+    cfg, p = loop.config, loop.params
+    dtype = p.sample_time.dtype
+    n = cfg.n_steps
+    k_noise, k_dist = jax.random.split(key)
+    noise = jax.random.normal(k_noise, (n, 4), dtype) * p.noise_std
+    torque = jax.random.normal(k_dist, (n,), dtype) * p.disturbance_std
+    times = jnp.arange(n, dtype=dtype) * p.sample_time
+    coeffs = af.discretize(p.filter, p.sample_time)
+    out = CART_POLE_OUTPUT
+    zero = jnp.zeros((), dtype)
+
+    def step(c: _Carry, inputs):
+        t, noise_k, d_k = inputs
+        x, z = c.w[:4], c.w[4]
+        xm = x + noise_k
+        r = reference.position(cfg.reference, t, p.reference)
+        x_ref = jnp.stack([r, zero, zero, zero])
+        u_lqr = -jnp.dot(p.gain, xm - x_ref)
+        f_nlga = af.friction_estimate(c.filter)
+        v_model = compensators.model_velocity_update(
+            c.model_velocity, xm[1], p.model_compensator, p.sample_time
+        )
+        f_model = compensators.model_friction(v_model, p.model_compensator)
+        f_true = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
+        on = t >= p.switch_on
+        f_comp = jnp.where(on, compensators.select(cfg.compensator, f_nlga, f_model, f_true), zero)
+        u = u_lqr + f_comp
+        filt = af.update(
+            c.filter,
+            plant.horizontal_momentum_velocity(xm, p.nominal),
+            out.m1(xm, p.nominal),
+            out.m2(xm, u, p.nominal),
+            coeffs,
+        )
+        w_next = integrate_plant(cfg, p, c.w, u, d_k)
+        # A failed run is frozen where it failed, so one bad run cannot poison a batch.
+        nonfinite = c.nonfinite | ~jnp.all(jnp.isfinite(w_next))
+        diverged = (
+            c.diverged
+            | (jnp.abs(x[2]) > p.divergence_angle)
+            | (jnp.abs(x[0]) > p.divergence_position)
+        )
+        failed = nonfinite | diverged
+        w_next = jnp.where(failed, c.w, w_next)
+        acc = accumulate(
+            c.acc,
+            in_window=(t >= p.window_start) & (t < p.window_stop) & ~failed,
+            before=(t < p.switch_on) & ~failed,
+            tracking_error=x[0] - r,
+            estimate_error=f_nlga - f_true,
+            model_estimate_error=f_model - f_true,
+            angle=jnp.where(failed, zero, x[2]),
+            control=u,
+        )
+        carry = _Carry(w_next, filt, v_model, acc, diverged, nonfinite)
+        if not record:
+            return carry, None
+        return carry, Trajectory(
+            t, x, xm, r, u, f_true, f_nlga, f_model, f_comp, d_k, c.filter.covariance
+        )
+
+    w0 = jnp.concatenate([p.initial_state, jnp.zeros((1,), dtype)])
+    false = jnp.zeros((), bool)
+    carry0 = _Carry(w0, af.init(p.filter), zero, accumulator(dtype), false, false)
+    final, traj = jax.lax.scan(step, carry0, (times, noise, torque))
+    metrics = finalize(final.acc, final.diverged, final.nonfinite)
+    return traj, metrics
+
+
+def rollout(loop: ClosedLoop, key: Array) -> tuple[Trajectory, Metrics]:
+    """Simulate the closed loop once.
+
+    Args:
+        loop: from :func:`build`.
+        key: PRNG key of the noise and disturbance realisation.
+
+    Returns:
+        ``(trajectory, metrics)``.
+    """
+    return _simulate(loop, key, record=True)
+
+
+def rollout_metrics(loop: ClosedLoop, key: Array) -> Metrics:
+    """:func:`rollout` without storing the trajectory: memory independent of the horizon."""
+    return _simulate(loop, key, record=False)[1]
+
+
+_rollout_jit = jax.jit(rollout)
+
+
+def simulate(scenario: Scenario, key: Array | None = None, dtype=None):
+    """Build and run one scenario (jitted), key from ``scenario.simulation.seed`` by default.
+
+    Returns:
+        ``(trajectory, metrics)`` as NumPy arrays.
+    """
+    loop = build(scenario, dtype)
+    key = jax.random.key(scenario.simulation.seed) if key is None else key
+    traj, metrics = _rollout_jit(loop, key)
+    return jax.tree.map(np.asarray, traj), jax.tree.map(np.asarray, metrics)
