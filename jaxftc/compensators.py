@@ -40,14 +40,17 @@ def model_friction(filtered_velocity: Array, p: ModelCompensatorParams) -> Array
     return p.coulomb * smooth_sign(filtered_velocity, p.smoothing) + p.viscous * filtered_velocity
 
 
-def select(kind: str, nlga: Array, model: Array, oracle: Array) -> Array:
-    """The compensating force of compensator ``kind`` (static)."""
-    if kind == "none":
-        return jnp.zeros_like(nlga)
-    if kind == "nlga":
-        return nlga
-    if kind == "model":
-        return model
-    if kind == "oracle":
-        return oracle
-    raise ValueError(f"compensator {kind!r} is not one of {', '.join(KINDS)}")
+def one_hot(kind: str, dtype=jnp.float32) -> Array:
+    """Selector of compensator ``kind``: a one-hot ``(4,)`` over :data:`KINDS`.
+
+    The selector is a pytree leaf, not static: one compiled rollout serves every compensator,
+    and ``vmap`` over stacked selectors runs them side by side (paired comparisons).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"compensator {kind!r} is not one of {', '.join(KINDS)}")
+    return jnp.asarray([k == kind for k in KINDS], dtype)
+
+
+def select(selector: Array, nlga: Array, model: Array, oracle: Array) -> Array:
+    """The compensating force picked by ``selector`` (from :func:`one_hot`)."""
+    return selector[1] * nlga + selector[2] * model + selector[3] * oracle

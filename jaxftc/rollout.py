@@ -41,6 +41,7 @@ class LoopParams(NamedTuple):
     filter: af.FilterParams
     gain: Array  # LQR gain K, (4,)
     model_compensator: compensators.ModelCompensatorParams
+    compensator: Array  # one-hot (4,) over compensators.KINDS (none, nlga, model, oracle)
     switch_on: Array  # s
     reference: reference.ReferenceParams
     noise_std: Array  # (4,)
@@ -58,7 +59,6 @@ class LoopConfig:
     """Static part of a closed loop: selects code paths and shapes."""
 
     friction_model: str
-    compensator: str
     reference: str
     n_steps: int
     substeps: int
@@ -71,6 +71,10 @@ class ClosedLoop:
 
     config: LoopConfig
     params: LoopParams
+
+    def with_compensator(self, kind: str) -> ClosedLoop:
+        """Copy with another compensator (same compiled code: the selector is a leaf)."""
+        return self.replace(compensator=compensators.one_hot(kind, self.params.sample_time.dtype))
 
     def replace(self, **changes) -> ClosedLoop:
         """Copy with some :class:`LoopParams` fields replaced (works on traced values)."""
@@ -156,6 +160,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
             bandwidth=a(s.filter.bandwidth if cp.model_bandwidth is None else cp.model_bandwidth),
             smoothing=a(fr.smoothing),
         ),
+        compensator=compensators.one_hot(cp.kind, dtype),
         switch_on=a(cp.switch_on),
         reference=reference.ReferenceParams(
             a(s.reference.amplitude), a(s.reference.period), a(s.reference.offset)
@@ -169,7 +174,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         divergence_angle=a(s.simulation.divergence_angle),
         divergence_position=a(s.simulation.divergence_position),
     )
-    config = LoopConfig(fr.model, cp.kind, s.reference.kind, s.n_steps, s.simulation.substeps)
+    config = LoopConfig(fr.model, s.reference.kind, s.n_steps, s.simulation.substeps)
     return ClosedLoop(config, params)
 
 
@@ -212,8 +217,12 @@ class _Carry(NamedTuple):
     nonfinite: Array
 
 
-def _simulate(loop: ClosedLoop, key: Array, record: bool):
+def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat: bool = False):
     cfg, p = loop.config, loop.params
+    if every < 1 or cfg.n_steps % every:
+        raise ValueError(
+            f"every = {every!r}: must be a positive divisor of the number of steps {cfg.n_steps}"
+        )
     dtype = p.sample_time.dtype
     n = cfg.n_steps
     k_noise, k_dist = jax.random.split(key)
@@ -238,7 +247,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool):
         f_model = compensators.model_friction(v_model, p.model_compensator)
         f_true = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
         on = t >= p.switch_on
-        f_comp = jnp.where(on, compensators.select(cfg.compensator, f_nlga, f_model, f_true), zero)
+        f_comp = jnp.where(on, compensators.select(p.compensator, f_nlga, f_model, f_true), zero)
         u = u_lqr + f_comp
         filt = af.update(
             c.filter,
@@ -277,30 +286,49 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool):
     w0 = jnp.concatenate([p.initial_state, jnp.zeros((1,), dtype)])
     false = jnp.zeros((), bool)
     carry0 = _Carry(w0, af.init(p.filter), zero, accumulator(dtype), false, false)
-    final, traj = jax.lax.scan(step, carry0, (times, noise, torque))
+    # Rematerialising the step keeps only the carry per step for the backward pass.
+    body = jax.checkpoint(step) if remat else step
+    inputs = (times, noise, torque)
+    if record and every > 1:
+        blocks = jax.tree.map(lambda a: a.reshape((n // every, every) + a.shape[1:]), inputs)
+
+        def block(c, xs):
+            c, ys = jax.lax.scan(body, c, xs)
+            return c, jax.tree.map(lambda y: y[0], ys)
+
+        final, traj = jax.lax.scan(block, carry0, blocks)
+    else:
+        final, traj = jax.lax.scan(body, carry0, inputs)
     metrics = finalize(final.acc, final.diverged, final.nonfinite)
     return traj, metrics
 
 
-def rollout(loop: ClosedLoop, key: Array) -> tuple[Trajectory, Metrics]:
+def rollout(
+    loop: ClosedLoop, key: Array, every: int = 1, remat: bool = False
+) -> tuple[Trajectory, Metrics]:
     """Simulate the closed loop once.
 
     Args:
         loop: from :func:`build`.
         key: PRNG key of the noise and disturbance realisation.
+        every: record every ``every``-th sample only (static; must divide ``n_steps``).
+            Metrics always use every sample.
+        remat: rematerialise each step in the backward pass (``jax.checkpoint``, static):
+            gradient memory becomes the carry per step instead of every intermediate.
 
     Returns:
-        ``(trajectory, metrics)``.
+        ``(trajectory, metrics)``; the trajectory has ``n_steps // every`` samples.
     """
-    return _simulate(loop, key, record=True)
+    return _simulate(loop, key, record=True, every=every, remat=remat)
 
 
-def rollout_metrics(loop: ClosedLoop, key: Array) -> Metrics:
-    """:func:`rollout` without storing the trajectory: memory independent of the horizon."""
-    return _simulate(loop, key, record=False)[1]
+def rollout_metrics(loop: ClosedLoop, key: Array, remat: bool = False) -> Metrics:
+    """:func:`rollout` without storing the trajectory: memory independent of the horizon
+    (in the forward pass; pass ``remat=True`` to bound it under ``jax.grad`` too)."""
+    return _simulate(loop, key, record=False, remat=remat)[1]
 
 
-_rollout_jit = jax.jit(rollout)
+_rollout_jit = jax.jit(rollout, static_argnames=("every", "remat"))
 
 
 def simulate(scenario: Scenario, key: Array | None = None, dtype=None):
