@@ -226,7 +226,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     dtype = p.sample_time.dtype
     n = cfg.n_steps
     k_noise, k_dist = jax.random.split(key)
-    noise = jax.random.normal(k_noise, (n, 4), dtype) * p.noise_std
+    noise = jax.random.normal(k_noise, (n, 4), dtype) * p.noise_std[None, :]
     torque = jax.random.normal(k_dist, (n,), dtype) * p.disturbance_std
     times = jnp.arange(n, dtype=dtype) * p.sample_time
     coeffs = af.discretize(p.filter, p.sample_time)
