@@ -1,0 +1,465 @@
+"""Scenario distributions: which leaves of a built closed loop are random, and how.
+
+A :class:`Distribution` is a frozen, validated description (parsed from the ``[montecarlo]``
+table of a scenario TOML); :func:`sample` ``(dist, loop, key)`` is a pure, jittable and
+vmappable function that returns a perturbed copy of a built :class:`~jaxftc.ClosedLoop` and the
+values it drew. Nothing is recompiled between draws: only leaves change.
+
+TOML format (one entry per parameter; a parameter left out keeps its default distribution)::
+
+    [montecarlo]
+    cart_mass = { family = "uniform", low = 0.9, high = 1.1 }       # x nominal M
+    coulomb = { family = "lognormal", median = 1.2, sigma = 0.3 }   # x scenario Fc
+    initial_angle = { family = "truncated", mean = 0, std = 0.03, low = -0.05, high = 0.05 }
+    pole_length = 1.05        # a bare number: fixed, in the parameter's default mode
+    disturbance_std = { family = "scenario" }                        # not sampled
+
+and on the command line ``--set 'montecarlo.cart_mass={family="normal", mean=1, std=0.02}'``
+(the value is TOML) or ``--set montecarlo.coulomb=2``.
+
+Families and their keys:
+
+- ``fixed``: ``value``.
+- ``uniform``: ``low < high`` (``low == high`` is allowed and is a fixed value).
+- ``normal``: ``mean``, ``std >= 0``; only for parameters that may take any sign.
+- ``lognormal``: ``median > 0``, ``sigma >= 0`` (std of the logarithm): ``median exp(sigma z)``.
+- ``truncated``: normal ``mean``, ``std > 0`` truncated to ``[low, high]``.
+- ``scenario``: keep the value of the built loop (not sampled).
+
+Every entry may set ``relative = true`` (the draw multiplies the parameter's *reference value*)
+or ``false`` (the draw is the value itself, in SI units); the default is the parameter's
+default mode in :data:`PARAMETERS`. A distribution whose support leaves the physical range of
+its parameter (a negative mass, a negative std) is refused.
+
+Parameters (reference value for ``relative``; what is changed in :class:`~jaxftc.LoopParams`):
+
+==================  ==================================  ==========================================
+name                reference value                     perturbs
+==================  ==================================  ==========================================
+cart_mass           nominal model ``M``                 ``plant.cart_mass``
+pole_mass           nominal model ``m``                 ``plant.pole_mass``
+pole_length         nominal model ``L``                 ``plant.pole_length``
+friction_scale      1 (a common factor)                 plant ``Fc``, ``Fs``, ``Fv`` together
+coulomb             scenario ``Fc``                     ``friction.coulomb``
+static              scenario ``Fs``                     ``friction.static``
+viscous             scenario ``Fv``                     ``friction.viscous``
+stribeck_velocity   scenario ``vs``                     ``friction.stribeck_velocity``
+noise_std           scenario noise std (all 4 states)   ``noise_std`` (relative only)
+disturbance_std     scenario torque std                 ``disturbance_std``
+initial_angle       (absolute only), rad                ``initial_state[2]``
+==================  ==================================  ==========================================
+
+Mismatch is plant-only: the controller gain, the filter and ``params.nominal`` keep the nominal
+model. Friction ageing changes the plant's friction only: ``params.model_compensator`` keeps the
+coefficients it was built with (a stale model, as in practice). Defaults (:data:`DEFAULTS`,
+issue 3): ``M``, ``m`` x U(0.9, 1.1), ``L`` x U(0.95, 1.05), ``Fc``, ``Fs``, ``Fv`` each
+x U(0.7, 2.0) independently, noise and disturbance std x U(0.5, 2), initial pole angle
+U(-0.05, 0.05) rad, ``stribeck_velocity`` and ``friction_scale`` not sampled.
+
+Each parameter draws from its own key, ``fold_in(key, index in PARAMETERS)``: changing the
+distribution of one parameter does not change the draws of the others.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .rollout import ClosedLoop
+from .scenario import ScenarioError
+
+FAMILIES = ("fixed", "uniform", "normal", "lognormal", "truncated", "scenario")
+
+_FAMILY_KEYS = {
+    "fixed": ("value",),
+    "uniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "lognormal": ("median", "sigma"),
+    "truncated": ("mean", "std", "low", "high"),
+    "scenario": (),
+}
+
+
+@dataclass(frozen=True)
+class ParameterInfo:
+    """What a sampled parameter is: its physical range and how a draw is applied."""
+
+    doc: str
+    unit: str
+    support: str  # "positive", "nonnegative" or "real"
+    modes: tuple[str, ...]  # allowed of ("relative", "absolute")
+    default_relative: bool
+
+
+PARAMETERS: dict[str, ParameterInfo] = {
+    "cart_mass": ParameterInfo(
+        "plant cart mass M", "kg", "positive", ("relative", "absolute"), True
+    ),
+    "pole_mass": ParameterInfo(
+        "plant pole mass m", "kg", "positive", ("relative", "absolute"), True
+    ),
+    "pole_length": ParameterInfo(
+        "plant pole length L", "m", "positive", ("relative", "absolute"), True
+    ),
+    "friction_scale": ParameterInfo(
+        "common factor on the plant's Fc, Fs, Fv", "1", "nonnegative", ("relative",), True
+    ),
+    "coulomb": ParameterInfo(
+        "plant Coulomb friction Fc", "N", "nonnegative", ("relative", "absolute"), True
+    ),
+    "static": ParameterInfo(
+        "plant breakaway friction Fs", "N", "nonnegative", ("relative", "absolute"), True
+    ),
+    "viscous": ParameterInfo(
+        "plant viscous friction Fv", "N s/m", "nonnegative", ("relative", "absolute"), True
+    ),
+    "stribeck_velocity": ParameterInfo(
+        "plant Stribeck velocity vs", "m/s", "positive", ("relative", "absolute"), True
+    ),
+    "noise_std": ParameterInfo(
+        "measurement noise std (all states)", "1", "nonnegative", ("relative",), True
+    ),
+    "disturbance_std": ParameterInfo(
+        "pivot torque std", "N m", "nonnegative", ("relative", "absolute"), True
+    ),
+    "initial_angle": ParameterInfo("initial pole angle", "rad", "real", ("absolute",), False),
+}
+
+
+@dataclass(frozen=True)
+class ParameterDistribution:
+    """The distribution of one parameter (validated by :meth:`from_value`).
+
+    Attributes:
+        family: one of :data:`FAMILIES`.
+        relative: the draw multiplies the reference value (else it is the value, SI units).
+        value, low, high, mean, std, median, sigma: the family's numbers (others ``None``).
+    """
+
+    family: str
+    relative: bool
+    value: float | None = None
+    low: float | None = None
+    high: float | None = None
+    mean: float | None = None
+    std: float | None = None
+    median: float | None = None
+    sigma: float | None = None
+
+    @classmethod
+    def from_value(cls, name: str, spec: Any, field: str | None = None) -> ParameterDistribution:
+        """Parse and validate one entry (a table, or a bare number meaning ``fixed``).
+
+        Raises:
+            ScenarioError: naming ``field`` (default ``montecarlo.<name>``), the bad value and
+                the rule.
+        """
+        field = field or f"montecarlo.{name}"
+        if name not in PARAMETERS:
+            raise ScenarioError(
+                f"{field}: unknown parameter {name!r} (allowed: {', '.join(PARAMETERS)})"
+            )
+        info = PARAMETERS[name]
+        if _is_number(spec):
+            spec = {"family": "fixed", "value": spec}
+        if not isinstance(spec, Mapping):
+            raise ScenarioError(
+                f"{field} = {spec!r}: must be a number or a table "
+                '{family = "...", ...} (families: ' + ", ".join(FAMILIES) + ")"
+            )
+        spec = dict(spec)
+        family = spec.pop("family", None)
+        if family not in FAMILIES:
+            raise ScenarioError(
+                f"{field}.family = {family!r}: must be one of {', '.join(FAMILIES)}"
+            )
+        relative = spec.pop("relative", info.default_relative)
+        if not isinstance(relative, bool):
+            raise ScenarioError(f"{field}.relative = {relative!r}: must be true or false")
+        mode = "relative" if relative else "absolute"
+        if family != "scenario" and mode not in info.modes:
+            raise ScenarioError(
+                f"{field}.relative = {str(relative).lower()}: {name} is {info.modes[0]} only"
+            )
+        allowed = _FAMILY_KEYS[family]
+        for key in spec:
+            if key not in allowed:
+                raise ScenarioError(
+                    f"{field}.{key}: unknown key for family {family!r} "
+                    f"(allowed: family, relative{''.join(', ' + k for k in allowed)})"
+                )
+        numbers = {}
+        for key in allowed:
+            if key not in spec:
+                raise ScenarioError(f"{field}.{key}: missing (family {family!r} needs it)")
+            v = spec[key]
+            if not _is_number(v) or not math.isfinite(v):
+                raise ScenarioError(f"{field}.{key} = {v!r}: must be a finite number")
+            numbers[key] = float(v)
+        dist = cls(family, relative, **numbers)
+        dist._check(name, field)
+        return dist
+
+    def _check(self, name: str, field: str) -> None:
+        support = PARAMETERS[name].support
+        bound = {"positive": "> 0", "nonnegative": ">= 0", "real": "finite"}[support]
+
+        def ok(x: float) -> bool:
+            return x > 0 if support == "positive" else (x >= 0 if support == "nonnegative" else 1)
+
+        f = self.family
+        if f in ("uniform", "truncated") and not self.low <= self.high:
+            raise ScenarioError(
+                f"{field}.low = {self.low!r}: must be <= {field}.high = {self.high!r}"
+            )
+        if f in ("normal", "truncated") and not self.std >= 0:
+            raise ScenarioError(f"{field}.std = {self.std!r}: must be >= 0")
+        if f == "truncated" and not self.std > 0:
+            raise ScenarioError(f"{field}.std = {self.std!r}: must be > 0 for a truncated normal")
+        if f == "lognormal":
+            if not self.sigma >= 0:
+                raise ScenarioError(f"{field}.sigma = {self.sigma!r}: must be >= 0")
+            if not self.median > 0:
+                raise ScenarioError(f"{field}.median = {self.median!r}: must be > 0")
+        if f == "fixed" and not ok(self.value):
+            raise ScenarioError(f"{field}.value = {self.value!r}: {name} must be {bound}")
+        if f in ("uniform", "truncated") and not ok(self.low):
+            raise ScenarioError(
+                f"{field}.low = {self.low!r}: {name} must be {bound} (its support must be too)"
+            )
+        if f == "normal" and support != "real" and self.std > 0:
+            raise ScenarioError(
+                f"{field}.family = 'normal': {name} must be {bound}; use truncated or lognormal"
+            )
+        if f == "normal" and support != "real" and not ok(self.mean):
+            raise ScenarioError(f"{field}.mean = {self.mean!r}: {name} must be {bound}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The entry as a TOML/JSON-ready table that :meth:`from_value` reads back."""
+        out: dict[str, Any] = {"family": self.family}
+        if self.family != "scenario":
+            out["relative"] = self.relative
+        for key in _FAMILY_KEYS[self.family]:
+            out[key] = getattr(self, key)
+        return out
+
+    def draw(self, key: Array, dtype) -> Array:
+        """One draw (a scalar of ``dtype``); the factor when ``relative``, else the value."""
+        f = self.family
+
+        def c(v):
+            return jnp.asarray(v, dtype)
+
+        if f == "fixed":
+            return c(self.value)
+        if f == "uniform":
+            return jax.random.uniform(key, (), dtype, c(self.low), c(self.high))
+        if f == "normal":
+            return c(self.mean) + c(self.std) * jax.random.normal(key, (), dtype)
+        if f == "lognormal":
+            return c(self.median) * jnp.exp(c(self.sigma) * jax.random.normal(key, (), dtype))
+        if f == "truncated":
+            lo = (self.low - self.mean) / self.std
+            hi = (self.high - self.mean) / self.std
+            z = jax.random.truncated_normal(key, c(lo), c(hi), (), dtype)
+            return jnp.clip(c(self.mean) + c(self.std) * z, c(self.low), c(self.high))
+        raise ValueError(f"family {f!r} has no draw")  # "scenario" is handled by sample()
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _uniform(low: float, high: float, relative: bool = True) -> ParameterDistribution:
+    return ParameterDistribution("uniform", relative, low=low, high=high)
+
+
+DEFAULTS: dict[str, ParameterDistribution] = {
+    "cart_mass": _uniform(0.9, 1.1),
+    "pole_mass": _uniform(0.9, 1.1),
+    "pole_length": _uniform(0.95, 1.05),
+    "friction_scale": ParameterDistribution("fixed", True, value=1.0),
+    "coulomb": _uniform(0.7, 2.0),
+    "static": _uniform(0.7, 2.0),
+    "viscous": _uniform(0.7, 2.0),
+    "stribeck_velocity": ParameterDistribution("scenario", True),
+    "noise_std": _uniform(0.5, 2.0),
+    "disturbance_std": _uniform(0.5, 2.0),
+    "initial_angle": _uniform(-0.05, 0.05, relative=False),
+}
+"""The distribution of issue 3 (see the module docstring)."""
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A validated scenario distribution: one :class:`ParameterDistribution` per parameter.
+
+    Frozen and hashable, so it can be a static argument of ``jax.jit``. Build it with
+    :meth:`from_table`; ``Distribution()`` is :data:`DEFAULTS`.
+    """
+
+    parameters: tuple[tuple[str, ParameterDistribution], ...] = tuple(DEFAULTS.items())
+
+    @classmethod
+    def from_table(
+        cls, table: Mapping[str, Any] | None = None, ignore: Iterable[str] = (), prefix="montecarlo"
+    ) -> Distribution:
+        """Validated distribution from a ``[montecarlo]``-style table.
+
+        Args:
+            table: maps parameter names to entries (tables or bare numbers); missing
+                parameters keep their :data:`DEFAULTS`.
+            ignore: keys of the table that are not parameters (a tool's own settings, such
+                as ``runs``); every other unknown key is an error.
+            prefix: table name used in error messages.
+
+        Raises:
+            ScenarioError: one line naming the field, the value and the rule.
+        """
+        entries = dict(DEFAULTS)
+        skip = set(ignore)
+        for name, spec in (table or {}).items():
+            if name in skip:
+                continue
+            if name not in PARAMETERS:
+                raise ScenarioError(
+                    f"{prefix}.{name}: unknown parameter (allowed: {', '.join(PARAMETERS)}"
+                    + (f"; settings: {', '.join(sorted(skip))}" if skip else "")
+                    + ")"
+                )
+            entries[name] = ParameterDistribution.from_value(name, spec, f"{prefix}.{name}")
+        return cls(tuple((n, entries[n]) for n in PARAMETERS))
+
+    def __getitem__(self, name: str) -> ParameterDistribution:
+        return dict(self.parameters)[name]
+
+    @property
+    def sampled(self) -> tuple[str, ...]:
+        """Names of the parameters that are drawn (not ``fixed`` and not ``scenario``)."""
+        return tuple(n for n, d in self.parameters if d.family not in ("fixed", "scenario"))
+
+    def replace(self, **entries: Any) -> Distribution:
+        """Copy with some entries replaced (tables, numbers or ParameterDistribution)."""
+        table = {
+            n: (d.to_dict() if isinstance(d, ParameterDistribution) else d)
+            for n, d in entries.items()
+        }
+        current = {n: d.to_dict() for n, d in self.parameters}
+        return Distribution.from_table({**current, **table})
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict (TOML/JSON-ready; :meth:`from_table` reads it back)."""
+        return {n: d.to_dict() for n, d in self.parameters}
+
+
+def draw(dist: Distribution, key: Array, dtype=jnp.float32) -> dict[str, Array]:
+    """The draws of every parameter that is not ``scenario`` (factors for relative entries).
+
+    Args:
+        dist: the distribution.
+        key: PRNG key; parameter ``j`` of :data:`PARAMETERS` uses ``fold_in(key, j)``.
+        dtype: floating dtype of the draws.
+
+    Returns:
+        ``{name: scalar}`` in :data:`PARAMETERS` order.
+    """
+    out = {}
+    for j, (name, d) in enumerate(dist.parameters):
+        if d.family != "scenario":
+            out[name] = d.draw(jax.random.fold_in(key, j), dtype)
+    return out
+
+
+def sample(dist: Distribution, loop: ClosedLoop, key: Array) -> tuple[ClosedLoop, dict[str, Array]]:
+    """Draw one scenario from ``dist`` around a built loop.
+
+    Pure: jit it with ``dist`` static (or closed over) and ``vmap`` over ``key``
+    (``in_axes=(None, 0)`` for ``(loop, key)``).
+
+    Args:
+        dist: the distribution.
+        loop: a built closed loop (:func:`jaxftc.build`), unbatched.
+        key: PRNG key of this draw (independent of the noise key of the rollout).
+
+    Returns:
+        ``(perturbed_loop, draws)``: the loop with the plant, plant friction, noise and
+        disturbance levels and initial state replaced (nominal model, gain, filter and
+        model-based compensator untouched), and :func:`draw`'s dict.
+    """
+    p = loop.params
+    dtype = p.sample_time.dtype
+    draws = draw(dist, key, dtype)
+
+    def value(name: str, reference: Array) -> Array:
+        if name not in draws:
+            return reference
+        return draws[name] * reference if dist[name].relative else draws[name]
+
+    nominal = p.nominal
+    plant_params = p.plant._replace(
+        **{
+            name: (value(name, getattr(nominal, name)) if name in draws else getattr(p.plant, name))
+            for name in ("cart_mass", "pole_mass", "pole_length")
+        }
+    )
+    common = draws.get("friction_scale", jnp.ones((), dtype))
+    fr = p.friction
+    friction = fr._replace(
+        coulomb=common * value("coulomb", fr.coulomb),
+        static=common * value("static", fr.static),
+        viscous=common * value("viscous", fr.viscous),
+        stribeck_velocity=value("stribeck_velocity", fr.stribeck_velocity),
+    )
+    noise_std = p.noise_std * draws["noise_std"] if "noise_std" in draws else p.noise_std
+    initial_state = p.initial_state
+    if "initial_angle" in draws:
+        initial_state = initial_state.at[2].set(draws["initial_angle"])
+    new = loop.replace(
+        plant=plant_params,
+        friction=friction,
+        noise_std=noise_std,
+        disturbance_std=value("disturbance_std", p.disturbance_std),
+        initial_state=initial_state,
+    )
+    return new, draws
+
+
+def friction_scale(dist: Distribution, draws: Mapping[str, Any]) -> Any:
+    """The friction ageing factor of a draw: the geometric mean of the factors on ``Fc``,
+    ``Fs``, ``Fv`` (each times ``friction_scale``). Works on NumPy or JAX arrays of draws.
+
+    Raises:
+        ScenarioError: when one of the three is drawn in absolute terms (no factor exists).
+    """
+    common = draws.get("friction_scale", 1.0)
+    factors = []
+    for name in ("coulomb", "static", "viscous"):
+        d = dist[name]
+        if d.family == "scenario":
+            factors.append(1.0)
+        elif not d.relative:
+            raise ScenarioError(
+                f"montecarlo.{name}.relative = false: the friction scale needs relative entries"
+            )
+        else:
+            factors.append(draws[name])
+    return common * (factors[0] * factors[1] * factors[2]) ** (1.0 / 3.0)
+
+
+__all__ = [
+    "DEFAULTS",
+    "FAMILIES",
+    "PARAMETERS",
+    "Distribution",
+    "ParameterDistribution",
+    "ParameterInfo",
+    "draw",
+    "friction_scale",
+    "sample",
+]
