@@ -7,11 +7,15 @@ Continuous-time filter, for the decoupled output ``y = xbar`` with ``dy/dt = M1 
     d/dt P    = beta P - P^2 M1f^2 / N^2,   P(0) = P0 > 0,   optionally P <= P_max
     d/dt fhat = P eps M1f,                 fhat(0) = 0
 
-Discretisation at the sample time ``T`` (inputs held over the sample, zero-order hold): every
-equation is integrated exactly over the sample with its coefficients frozen at the sample's
-start: the low-pass filters and the logistic ``P`` equation have closed forms, and ``fhat`` is
-linear in itself with rate ``k = P M1f^2 / N^2``. This is unconditionally stable in ``beta``,
-``lam`` and ``T``, so gradient-based tuning can explore large gains without the filter blowing up.
+Discretisation at the sample time ``T``. At sample ``k`` the three low-pass filters are first
+brought from ``t_{k-1}`` to ``t_k`` exactly: ``M1`` and ``M2`` held over the sample (zero-order
+hold, as the input ``u`` is), the output ``y`` linear between its samples (first-order hold:
+``y`` is a state, it does not jump). With that, ``y - lam yf - M2f = M1f f`` holds exactly at the
+samples for a constant fault, so the estimate has no sampling bias. Then ``P`` and ``fhat`` are
+integrated over ``[t_k, t_{k+1}]`` exactly with their coefficients frozen at ``t_k``: the
+logistic ``P`` equation has a closed form, and ``fhat`` is linear in itself with rate
+``k = P M1f^2 / N^2``. This is unconditionally stable in ``beta``, ``lam`` and ``T``, so
+gradient-based tuning can explore large gains without the filter blowing up.
 
 The component is an optax-style pair of pure functions, :func:`init` and :func:`update`, over a
 :class:`FilterState`; :func:`run` applies it to a recorded stream.
@@ -36,13 +40,18 @@ class FilterParams(NamedTuple):
 
 
 class FilterState(NamedTuple):
-    """Filter state after a sample: filtered regressors, covariance and fault estimate."""
+    """Filter state between samples: filtered signals at the last sample, the last sample's
+    inputs (held/interpolated over the next one), covariance and fault estimate."""
 
     m1_filtered: Array
     m2_filtered: Array
     output_filtered: Array
     covariance: Array
     fault_estimate: Array  # fhat; the friction estimate is -fhat
+    last_m1: Array
+    last_m2: Array
+    last_output: Array
+    started: Array  # 0 before the first sample, 1 after
 
 
 class FilterCoefficients(NamedTuple):
@@ -50,7 +59,8 @@ class FilterCoefficients(NamedTuple):
 
     bandwidth: Array
     decay: Array  # exp(-lam T)
-    gain: Array  # (1 - exp(-lam T)) / lam
+    gain: Array  # (1 - exp(-lam T)) / lam: response to a held input
+    ramp_gain: Array  # response to an input rising by 1 over the sample
     growth: Array  # exp(beta T)
     growth_integral: Array  # (exp(beta T) - 1) / beta
     sample_time: Array
@@ -61,10 +71,14 @@ def discretize(params: FilterParams, sample_time: Array) -> FilterCoefficients:
     """Constants of the exact-over-a-sample discretisation at sample time ``T`` (s)."""
     lam, beta = params.bandwidth, params.forgetting_factor
     decay = jnp.exp(-lam * sample_time)
+    gain = -jnp.expm1(-lam * sample_time) / lam
+    # int_0^T exp(-lam (T - s)) s / T ds
+    ramp_gain = gain - (1.0 - decay * (1.0 + lam * sample_time)) / (lam**2 * sample_time)
     return FilterCoefficients(
         bandwidth=lam,
         decay=decay,
-        gain=-jnp.expm1(-lam * sample_time) / lam,
+        gain=gain,
+        ramp_gain=ramp_gain,
         growth=jnp.exp(beta * sample_time),
         growth_integral=jnp.expm1(beta * sample_time) / beta,
         sample_time=jnp.asarray(sample_time, decay.dtype),
@@ -76,7 +90,7 @@ def init(params: FilterParams) -> FilterState:
     """Initial state: filters at rest, ``P = P0``, ``fhat = 0``."""
     p0 = jnp.asarray(params.initial_covariance)
     zero = jnp.zeros_like(p0)
-    return FilterState(zero, zero, zero, p0, zero)
+    return FilterState(zero, zero, zero, p0, zero, zero, zero, zero, zero)
 
 
 def _one_minus_exp_over(z: Array) -> Array:
@@ -101,7 +115,17 @@ def update(
     Returns:
         The state at the next sample.
     """
-    m1f, m2f, yf, cov, fhat = state
+    # Filters from the previous sample to this one (nothing to do at the first sample).
+    c = coeffs
+    go = state.started
+    m1f = state.m1_filtered + go * ((c.decay - 1.0) * state.m1_filtered + c.gain * state.last_m1)
+    m2f = state.m2_filtered + go * ((c.decay - 1.0) * state.m2_filtered + c.gain * state.last_m2)
+    yf = state.output_filtered + go * (
+        (c.decay - 1.0) * state.output_filtered
+        + c.gain * state.last_output
+        + c.ramp_gain * (output - state.last_output)
+    )
+    cov, fhat = state.covariance, state.fault_estimate
     n2 = 1.0 + m1f**2
     eps = (output - m1f * fhat - m2f - coeffs.bandwidth * yf) / n2
     rate = cov * m1f**2 / n2
@@ -111,11 +135,7 @@ def update(
     cov_next = cov * coeffs.growth / (1.0 + (m1f**2 / n2) * cov * coeffs.growth_integral)
     cov_next = jnp.minimum(cov_next, coeffs.max_covariance)
     return FilterState(
-        coeffs.decay * m1f + coeffs.gain * m1,
-        coeffs.decay * m2f + coeffs.gain * m2,
-        coeffs.decay * yf + coeffs.gain * output,
-        cov_next,
-        fhat_next,
+        m1f, m2f, yf, cov_next, fhat_next, m1, m2, output, jnp.ones_like(state.started)
     )
 
 

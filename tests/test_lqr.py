@@ -1,0 +1,52 @@
+"""LQR: jacfwd linearisation against MODEL.md's hand-written A, B; gain against control.lqr."""
+
+import control
+import numpy as np
+
+from jaxftc import lqr, plant
+
+NOMINAL = plant.CartPoleParams(1.0, 0.1, 0.3, 9.81)
+
+
+def hand_ab(M=1.0, m=0.1, L=0.3, g=9.81):
+    A = np.array(
+        [[0, 1, 0, 0], [0, 0, -m * g / M, 0], [0, 0, 0, 1], [0, 0, (M + m) * g / (M * L), 0]]
+    )
+    B = np.array([[0], [1 / M], [0], [-1 / (M * L)]])
+    return A, B
+
+
+def test_linearisation_matches_the_hand_form():
+    A, B = lqr.linearize(NOMINAL)
+    Ah, Bh = hand_ab()
+    np.testing.assert_allclose(A, Ah, atol=1e-12)
+    np.testing.assert_allclose(B, Bh, atol=1e-12)
+    # independent of the cart position (paper Sec. 4)
+    A2, B2 = lqr.linearize(NOMINAL, cart_position=3.7)
+    np.testing.assert_allclose(A2, Ah, atol=1e-12)
+
+
+def test_gain_equals_control_lqr_on_the_hand_a_b():
+    K, poles = lqr.gain(NOMINAL, [10.0] * 4, 1.0)
+    Ah, Bh = hand_ab()
+    Kref, _, _ = control.lqr(Ah, Bh, 10 * np.eye(4), np.eye(1))
+    np.testing.assert_allclose(K, np.asarray(Kref).ravel(), rtol=1e-10)
+    # MODEL.md's printed values
+    np.testing.assert_allclose(K, [-3.1623, -5.3506, -39.686, -7.4483], atol=1e-3)
+
+
+def test_closed_loop_is_stable_with_the_model_md_poles():
+    K, poles = lqr.gain(NOMINAL, [10.0] * 4, 1.0)
+    Ah, Bh = hand_ab()
+    eig = np.linalg.eigvals(Ah - Bh @ K[None, :])
+    assert np.all(eig.real < 0)
+    expected = np.array([-13.49, -2.454 + 1.044j, -2.454 - 1.044j, -1.078])
+    np.testing.assert_allclose(np.sort_complex(eig), np.sort_complex(expected), atol=2e-3)
+    np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(eig), atol=1e-8)
+
+
+def test_scalar_lqr_closed_form():
+    """python-control's textbook case applied through the same call: S = sqrt(QR), K = S/R."""
+    K, S, _ = control.lqr(np.zeros((1, 1)), np.ones((1, 1)), 4.0, 1.0)
+    np.testing.assert_allclose(S, 2.0)
+    np.testing.assert_allclose(K, 2.0)

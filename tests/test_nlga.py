@@ -1,0 +1,79 @@
+"""NLGA design: decoupling, detectability, M1/M2 against paper Eq. 14 and MODEL.md identities."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxftc import nlga, plant
+
+P = plant.CartPoleParams(1.0, 0.1, 0.3, 9.81)
+
+
+def states(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    return jnp.asarray(rng.uniform(-1, 1, (n, 4)) * np.array([1.0, 2.0, 1.4, 5.0]))
+
+
+@pytest.fixture(scope="module")
+def design():
+    return nlga.cart_pole_design(P)
+
+
+def test_output_is_decoupled_from_the_pivot_torque(design):
+    for x in states():
+        assert abs(float(design.disturbance_gain(x, P))) < 1e-13
+
+
+def test_m1_matches_paper_eq14_and_its_simplification(design):
+    M, m = P.cart_mass, P.pole_mass
+    for x in states(seed=1):
+        c, s = np.cos(float(x[2])), np.sin(float(x[2]))
+        eq14 = (1 - m * c**2 / (M + m)) / (M + m * s**2)
+        np.testing.assert_allclose(design.m1(x, P), eq14, rtol=1e-13)
+        np.testing.assert_allclose(design.m1(x, P), 1 / (M + m), rtol=1e-13)
+
+
+def test_m2_simplifies_to_u_over_total_mass(design):
+    """Gravity and centripetal terms of L_n xbar cancel exactly (MODEL.md)."""
+    M, m = P.cart_mass, P.pole_mass
+    rng = np.random.default_rng(2)
+    for x in states(seed=2):
+        u = rng.normal()
+        np.testing.assert_allclose(design.m2(x, u, P), u / (M + m), atol=1e-12)
+
+
+def test_output_derivative_identity(design):
+    """dxbar/dt = M1 f + M2 along the full dynamics, any d (the filter's model, Eq. 10)."""
+    rng = np.random.default_rng(3)
+    for x in states(seed=3):
+        u, F, d = rng.normal(size=3)
+        from jax import grad
+
+        rate = jnp.dot(
+            grad(plant.horizontal_momentum_velocity)(x, P), plant.vector_field(x, u, F, d, P)
+        )
+        np.testing.assert_allclose(rate, design.m1(x, P) * (-F) + design.m2(x, u, P), atol=1e-12)
+
+
+def test_coupled_output_is_refused():
+    with pytest.raises(nlga.DesignError, match="not decoupled"):
+        nlga.design(nlga.cart_pole_system(), lambda x, p: x[3], P, states(8))
+
+
+def test_undetectable_output_is_refused():
+    """The cart position is decoupled (L_pd x1 = 0) but blind to the fault (L_l x1 = 0)."""
+    with pytest.raises(nlga.DesignError, match="not detectable"):
+        nlga.design(nlga.cart_pole_system(), lambda x, p: x[0], P, states(8))
+
+
+def test_generic_design_on_another_system():
+    """A double integrator with a disturbance on a second channel: xbar = x2 works."""
+    sys = nlga.InputAffineSystem(
+        drift=lambda x, p: jnp.stack([x[1], 0.0 * x[0], -p * x[2]]),
+        input_field=lambda x, p: jnp.array([0.0, 1.0, 0.0]),
+        fault_field=lambda x, p: jnp.array([0.0, 1.0, 0.0]),
+        disturbance_field=lambda x, p: jnp.array([0.0, 0.0, 1.0]),
+    )
+    d = nlga.design(sys, lambda x, p: x[1], 2.0, jnp.ones((3, 3)))
+    np.testing.assert_allclose(d.m1(jnp.ones(3), 2.0), 1.0)
+    np.testing.assert_allclose(d.m2(jnp.ones(3), 0.5, 2.0), 0.5)
