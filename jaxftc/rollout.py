@@ -226,8 +226,10 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     dtype = p.sample_time.dtype
     n = cfg.n_steps
     k_noise, k_dist = jax.random.split(key)
-    noise = jax.random.normal(k_noise, (n, 4), dtype) * p.noise_std[None, :]
-    torque = jax.random.normal(k_dist, (n,), dtype) * p.disturbance_std
+    # Drawn in float32 whatever the dtype, so float32 and float64 runs of one key see the same
+    # noise and disturbance (the per-run comparison between dtypes is then meaningful).
+    noise = jax.random.normal(k_noise, (n, 4), jnp.float32).astype(dtype) * p.noise_std[None, :]
+    torque = jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std
     times = jnp.arange(n, dtype=dtype) * p.sample_time
     coeffs = af.discretize(p.filter, p.sample_time)
     out = CART_POLE_OUTPUT

@@ -1,0 +1,224 @@
+"""The closed-loop rollout: jit/vmap/grad composition, gradients against finite differences,
+the filter replayed alone, convergence to the continuous-time loop (scipy), dtypes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import jaxftc
+from jaxftc import adaptive_filter as af
+from jaxftc import friction, plant
+from jaxftc.rollout import CART_POLE_OUTPUT
+
+SHORT = {"simulation.duration": 2.0, "compensator.switch_on": 1.0}
+
+
+@pytest.fixture(scope="module")
+def short_loop():
+    return jaxftc.build(jaxftc.Scenario().with_overrides(SHORT))
+
+
+@pytest.fixture(scope="module")
+def short_run(short_loop):
+    return jax.jit(jaxftc.rollout)(short_loop, jax.random.key(3))
+
+
+def test_trajectory_shapes_and_timing(short_loop, short_run):
+    traj, metrics = short_run
+    n = short_loop.config.n_steps
+    assert traj.state.shape == (n, 4) and traj.control.shape == (n,)
+    np.testing.assert_allclose(traj.time, np.arange(n) * 1e-3, atol=1e-12)
+    np.testing.assert_array_equal(traj.state[0], [0, 0, 0, 0])
+    # compensation only from the switch-on time, and then equal to the NLGA estimate
+    on = np.asarray(traj.time) >= 1.0
+    np.testing.assert_array_equal(traj.compensation[~on], 0.0)
+    np.testing.assert_array_equal(traj.compensation[on], traj.friction_estimate[on])
+    # metrics are what the trajectory says, over the stated windows
+    err = np.asarray(traj.state[:, 0] - traj.reference)
+    np.testing.assert_allclose(metrics.tracking_rmse, np.sqrt(np.mean(err[on] ** 2)), rtol=1e-10)
+    np.testing.assert_allclose(
+        metrics.tracking_rmse_before, np.sqrt(np.mean(err[~on] ** 2)), rtol=1e-10
+    )
+    fe = np.asarray(traj.friction_estimate - traj.friction)
+    np.testing.assert_allclose(
+        metrics.friction_estimate_rmse, np.sqrt(np.mean(fe[on] ** 2)), rtol=1e-10
+    )
+    np.testing.assert_allclose(
+        metrics.max_abs_angle, np.max(np.abs(traj.state[on, 2])), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        metrics.control_effort, np.sqrt(np.mean(np.asarray(traj.control)[on] ** 2)), rtol=1e-10
+    )
+
+
+def test_noise_and_disturbance_have_the_configured_statistics(short_run):
+    traj, _ = short_run
+    noise = np.asarray(traj.measured_state - traj.state)
+    np.testing.assert_allclose(noise.std(axis=0), [1e-4, 1e-2, 1e-3, 1e-2], rtol=0.05)
+    assert np.asarray(traj.disturbance).std() == pytest.approx(5e-3, rel=0.05)
+
+
+def test_filter_replayed_alone_reproduces_the_in_loop_estimates(short_loop, short_run):
+    traj, _ = short_run
+    p = short_loop.params
+    xm, u = traj.measured_state, traj.control
+    y = jax.vmap(plant.horizontal_momentum_velocity, (0, None))(xm, p.nominal)
+    m1 = jax.vmap(CART_POLE_OUTPUT.m1, (0, None))(xm, p.nominal)
+    m2 = jax.vmap(CART_POLE_OUTPUT.m2, (0, 0, None))(xm, u, p.nominal)
+    estimates, _ = jax.jit(af.run)(p.filter, y, m1, m2, p.sample_time)
+    np.testing.assert_allclose(estimates, traj.friction_estimate, rtol=1e-13, atol=1e-15)
+
+
+def test_vmap_over_keys_equals_single_runs(short_loop):
+    keys = jax.random.split(jax.random.key(0), 3)
+    batched = jax.jit(jax.vmap(jaxftc.rollout_metrics, (None, 0)))(short_loop, keys)
+    single = jax.jit(jaxftc.rollout_metrics)
+    for i in range(3):
+        np.testing.assert_allclose(
+            batched.tracking_rmse[i], single(short_loop, keys[i]).tracking_rmse, rtol=1e-12
+        )
+
+
+def test_vmap_over_a_parameter_and_over_compensators(short_loop):
+    key = jax.random.key(1)
+
+    def run(beta):
+        f = short_loop.params.filter._replace(forgetting_factor=beta)
+        return jaxftc.rollout_metrics(short_loop.replace(filter=f), key).friction_estimate_rmse
+
+    betas = jnp.array([3.0, 12.0, 40.0])
+    batched = jax.jit(jax.vmap(run))(betas)
+    for b, value in zip(betas, batched, strict=True):
+        np.testing.assert_allclose(value, jax.jit(run)(b), rtol=1e-12)
+
+    selectors = jnp.stack(
+        [short_loop.with_compensator(k).params.compensator for k in ("none", "nlga", "oracle")]
+    )
+    by_comp = jax.jit(
+        jax.vmap(lambda s: jaxftc.rollout_metrics(short_loop.replace(compensator=s), key))
+    )(selectors)
+    # the uncompensated half is common to all: the same noise, the same plant until switch-on
+    np.testing.assert_allclose(
+        by_comp.tracking_rmse_before, by_comp.tracking_rmse_before[0], rtol=1e-12
+    )
+    assert len(set(np.round(np.asarray(by_comp.tracking_rmse), 12))) == 3
+
+
+def smooth_loss_setup():
+    s = jaxftc.Scenario().with_overrides(
+        {**SHORT, "friction.smoothing": 1e-3, "simulation.duration": 1.5}
+    )
+    loop = jaxftc.build(s)
+    keys = jax.random.split(jax.random.key(7), 2)
+
+    def loss(log_gains):
+        beta, lam = jnp.exp(log_gains)
+        f = loop.params.filter._replace(forgetting_factor=beta, bandwidth=lam)
+        m = jax.vmap(jaxftc.rollout_metrics, (None, 0))(loop.replace(filter=f), keys)
+        return jnp.mean(m.friction_estimate_rmse**2 + 10.0 * m.tracking_rmse**2)
+
+    return loss
+
+
+def test_gradient_in_beta_lambda_equals_central_differences():
+    loss = smooth_loss_setup()
+    x0 = jnp.log(jnp.array([12.0, 8.8]))
+    grad = np.asarray(jax.jit(jax.grad(loss))(x0))
+    f = jax.jit(loss)
+    h = 1e-5
+    fd = np.array([(f(x0 + h * e) - f(x0 - h * e)) / (2 * h) for e in np.eye(2)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-4)
+    assert np.all(np.abs(grad) > 0)
+
+
+def test_gradient_with_respect_to_physical_parameters_and_remat():
+    s = jaxftc.Scenario().with_overrides({**SHORT, "friction.smoothing": 1e-3})
+    loop = jaxftc.build(s)
+    key = jax.random.key(2)
+
+    def loss(coulomb, remat):
+        fr = loop.params.friction._replace(coulomb=coulomb)
+        return jaxftc.rollout_metrics(loop.replace(friction=fr), key, remat=remat).tracking_rmse
+
+    g = jax.jit(jax.grad(loss), static_argnums=1)
+    g_plain, g_remat = g(0.25, False), g(0.25, True)
+    np.testing.assert_allclose(g_plain, g_remat, rtol=1e-10)
+    f = jax.jit(loss, static_argnums=1)
+    h = 1e-5
+    np.testing.assert_allclose(g_plain, (f(0.25 + h, False) - f(0.25 - h, False)) / (2 * h),
+                               rtol=1e-4)
+
+
+def _continuous_loop(loop, t_end):
+    """The same loop in continuous time (controller and filter analog), by scipy."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), loop.params)
+    nominal_mass = float(p.nominal.cart_mass + p.nominal.pole_mass)
+    beta, lam = float(p.filter.forgetting_factor), float(p.filter.bandwidth)
+    K = np.asarray(p.gain)
+    fx = jax.jit(lambda x, u, F: plant.vector_field(x, u, F, 0.0, loop.params.plant))
+    fric = jax.jit(lambda v: friction.stribeck(v, loop.params.friction))
+    xbar = jax.jit(lambda x: plant.horizontal_momentum_velocity(x, loop.params.nominal))
+
+    def rhs(t, s):
+        x, (m1f, m2f, yf, P, fhat) = s[:4], s[4:]
+        r = float(p.reference.amplitude) * t / float(p.reference.period)
+        u = -K @ (x - np.array([r, 0, 0, 0])) - fhat
+        y = float(xbar(x))
+        m1, m2 = 1.0 / nominal_mass, u / nominal_mass  # MODEL.md's closed forms
+        n2 = 1 + m1f**2
+        eps = (y - m1f * fhat - m2f - lam * yf) / n2
+        dx = np.asarray(fx(x, u, fric(x[1])))
+        return np.concatenate(
+            [dx, [-lam * m1f + m1, -lam * m2f + m2, -lam * yf + y,
+                  beta * P - P**2 * m1f**2 / n2, P * eps * m1f]]
+        )
+
+    s0 = np.concatenate([p.initial_state, [0, 0, 0, float(p.filter.initial_covariance), 0]])
+    return solve_ivp(rhs, (0, t_end), s0, method="LSODA", rtol=1e-10, atol=1e-12,
+                     dense_output=True)
+
+
+@pytest.mark.slow
+def test_sampled_loop_converges_to_the_continuous_time_loop():
+    t_end = 3.0  # inside the first sawtooth period: a smooth reference
+    base = {"simulation.duration": t_end, "compensator.switch_on": 0.0,
+            "noise.state_std": [0.0] * 4, "disturbance.std": 0.0,
+            "friction.smoothing": 1e-2, "metrics.window_start": 0.0}
+    sol = None
+    errors = []
+    for ts in (4e-3, 2e-3, 1e-3, 5e-4):
+        loop = jaxftc.build(jaxftc.Scenario().with_overrides({**base, "simulation.sample_time": ts}))
+        if sol is None:
+            sol = _continuous_loop(loop, t_end)
+            assert sol.success
+        traj, _ = jax.jit(jaxftc.rollout)(loop, jax.random.key(0))
+        ref = sol.sol(np.asarray(traj.time))
+        err_x = np.max(np.abs(np.asarray(traj.state) - ref[:4].T) / np.array([0.1, 0.1, 0.01, 0.1]))
+        err_f = np.max(np.abs(np.asarray(traj.friction_estimate) + ref[8]))
+        errors.append(max(err_x, err_f))
+    errors = np.array(errors)
+    ratios = errors[:-1] / errors[1:]
+    assert np.all(ratios > 1.6), (errors, ratios)  # first order in the sample time
+    assert errors[-1] < 2e-2, errors
+
+
+def test_float32_and_float64_agree():
+    s = jaxftc.Scenario().with_overrides(SHORT)
+    m64 = jax.jit(jaxftc.rollout_metrics)(jaxftc.build(s, jnp.float64), jax.random.key(5))
+    loop32 = jaxftc.build(s, jnp.float32)
+    assert loop32.params.gain.dtype == jnp.float32
+    m32 = jax.jit(jaxftc.rollout_metrics)(loop32, jax.random.key(5))
+    assert m32.tracking_rmse.dtype == jnp.float32
+    for name in ("tracking_rmse", "friction_estimate_rmse", "max_abs_angle", "control_effort"):
+        np.testing.assert_allclose(getattr(m32, name), getattr(m64, name), rtol=2e-3)
+
+
+def test_diverging_run_is_frozen_and_flagged():
+    s = jaxftc.Scenario().with_overrides(
+        {**SHORT, "simulation.divergence_angle": 0.05, "initial.state": [0, 0, 0.1, 0]}
+    )
+    traj, m = jax.jit(jaxftc.rollout)(jaxftc.build(s), jax.random.key(0))
+    assert bool(m.diverged) and not bool(m.nonfinite)
+    np.testing.assert_array_equal(traj.state[-1], traj.state[-2])
