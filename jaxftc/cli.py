@@ -150,6 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="the paper's Figs. 3-6 and a metrics table")
     add_scenario_options(p)
     p.add_argument("--out", default="out/reproduce", metavar="DIR", help="output directory")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=32,
+        metavar="N",
+        help="seeds of the robustness sweep of the claims (default 32)",
+    )
     p.add_argument("--json", action="store_true", help="print the metrics on stdout")
     p.set_defaults(func=_cmd_reproduce)
 
