@@ -56,7 +56,9 @@ def test_lugre_steady_state_is_the_stribeck_curve():
     p = params()
     for v in [0.005, 0.02, -0.05, 0.3]:
         # steady state: the root of dz/dt (scipy), then the force there
-        z = brentq(lambda z: float(friction.friction_state_rate("lugre", v, z, p)), -1e-3, 1e-3)
+        z = brentq(
+            lambda z, v=v: float(friction.friction_state_rate("lugre", v, z, p)), -1e-3, 1e-3
+        )
         np.testing.assert_allclose(
             friction.friction_force("lugre", v, z, p), friction.stribeck(v, p), rtol=1e-6
         )

@@ -1,0 +1,122 @@
+"""The jaxftc console script: outputs, provenance, and exit code 2 on bad input."""
+
+import json
+import subprocess
+import sys
+import tomllib
+from importlib import import_module
+
+import numpy as np
+import pytest
+
+from jaxftc import cli
+from jaxftc.scenario import Scenario
+
+SHORT = ["--set", "simulation.duration=1.0", "--set", "compensator.switch_on=0.5"]
+
+
+def test_scenario_command_prints_loadable_defaults(capsys):
+    assert cli.main(["scenario"]) == 0
+    text = capsys.readouterr().out
+    assert Scenario.from_dict(tomllib.loads(text)) == Scenario()
+
+
+def test_simulate_writes_trajectory_summary_and_plot(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert (
+        cli.main(["simulate", *SHORT, "--set", "simulation.seed=4", "--out", str(out), "--json"])
+        == 0
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["seed"] == 4
+    assert summary["scenario"]["simulation"]["duration"] == 1.0
+    assert summary["versions"]["jax"] and summary["versions"]["jaxftc"]
+    assert set(summary["metrics"]) >= {
+        "tracking_rmse",
+        "friction_estimate_rmse",
+        "max_abs_angle",
+        "control_effort",
+    }
+    data = np.load(out / "trajectory.npz")
+    assert data["state"].shape == (1000, 4)
+    np.testing.assert_allclose(
+        summary["metrics"]["max_abs_angle"], np.max(np.abs(data["state"][500:, 2])), rtol=1e-12
+    )
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    assert json.loads((out / "summary.json").read_text()) == summary
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("plant.cart_mass=-1", "plant.cart_mass"),
+        ("noise.state_std=[0,-0.1,0,0]", "noise.state_std[1]"),
+        ("filter.bandwith=3", "filter.bandwith"),
+        ("filter.bandwidth=[1]", "filter.bandwidth"),
+        ("disturbance.std=nan", "disturbance.std"),
+        ("simulation.sample_time=50", "simulation.sample_time"),
+    ],
+)
+def test_bad_input_exits_2_before_compiling(override, field, tmp_path, capsys, monkeypatch):
+    def no_build(*a, **k):
+        raise AssertionError("build() reached with invalid input")
+
+    monkeypatch.setattr(import_module("jaxftc.rollout"), "build", no_build)
+    out = tmp_path / "never"
+    assert cli.main(["simulate", "--set", override, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxftc: error: ") and field in err[0]
+    assert not out.exists()
+
+
+def test_console_script_bad_input_has_no_traceback():
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxftc", "simulate", "--set", "plant.pole_length=0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert lines[-1] == "jaxftc: error: plant.pole_length = 0.0: must be > 0"
+    assert "Traceback" not in proc.stderr
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxftc", "simulate", "--bogus"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_reproduce_small(tmp_path, capsys):
+    out = tmp_path / "rep"
+    args = [
+        "reproduce",
+        "--set",
+        "simulation.duration=4.0",
+        "--set",
+        "compensator.switch_on=2.0",
+        "--set",
+        "reference.period=2.0",
+        "--seeds",
+        "2",
+        "--out",
+        str(out),
+        "--json",
+    ]
+    assert cli.main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert [r["compensator"] for r in result["table"]] == ["none", "nlga", "model", "oracle"]
+    for name in (
+        "fig3_friction_models",
+        "fig4_friction_estimates",
+        "fig5_tracking",
+        "fig6_tracking_zoom",
+    ):
+        assert (out / f"{name}.png").stat().st_size > 10_000
+    assert "| compensator |" in (out / "metrics.md").read_text()
+    # the uncompensated part is common to every loop (same noise, same plant)
+    before = {r["tracking_rmse_before_m"] for r in result["table"]}
+    assert len(before) == 1
