@@ -45,9 +45,7 @@ def test_trajectory_shapes_and_timing(short_loop, short_run):
     np.testing.assert_allclose(
         metrics.friction_estimate_rmse, np.sqrt(np.mean(fe[on] ** 2)), rtol=1e-10
     )
-    np.testing.assert_allclose(
-        metrics.max_abs_angle, np.max(np.abs(traj.state[on, 2])), rtol=1e-12
-    )
+    np.testing.assert_allclose(metrics.max_abs_angle, np.max(np.abs(traj.state[on, 2])), rtol=1e-12)
     np.testing.assert_allclose(
         metrics.control_effort, np.sqrt(np.mean(np.asarray(traj.control)[on] ** 2)), rtol=1e-10
     )
@@ -68,7 +66,8 @@ def test_filter_replayed_alone_reproduces_the_in_loop_estimates(short_loop, shor
     m1 = jax.vmap(CART_POLE_OUTPUT.m1, (0, None))(xm, p.nominal)
     m2 = jax.vmap(CART_POLE_OUTPUT.m2, (0, 0, None))(xm, u, p.nominal)
     estimates, _ = jax.jit(af.run)(p.filter, y, m1, m2, p.sample_time)
-    np.testing.assert_allclose(estimates, traj.friction_estimate, rtol=1e-13, atol=1e-15)
+    # the same arithmetic; XLA may fuse it differently inside the loop (FMA): <= 2 ulp apart
+    np.testing.assert_array_max_ulp(np.asarray(estimates), np.asarray(traj.friction_estimate), 2)
 
 
 def test_vmap_over_keys_equals_single_runs(short_loop):
@@ -147,8 +146,9 @@ def test_gradient_with_respect_to_physical_parameters_and_remat():
     np.testing.assert_allclose(g_plain, g_remat, rtol=1e-10)
     f = jax.jit(loss, static_argnums=1)
     h = 1e-5
-    np.testing.assert_allclose(g_plain, (f(0.25 + h, False) - f(0.25 - h, False)) / (2 * h),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        g_plain, (f(0.25 + h, False) - f(0.25 - h, False)) / (2 * h), rtol=1e-4
+    )
 
 
 def _continuous_loop(loop, t_end):
@@ -171,25 +171,39 @@ def _continuous_loop(loop, t_end):
         eps = (y - m1f * fhat - m2f - lam * yf) / n2
         dx = np.asarray(fx(x, u, fric(x[1])))
         return np.concatenate(
-            [dx, [-lam * m1f + m1, -lam * m2f + m2, -lam * yf + y,
-                  beta * P - P**2 * m1f**2 / n2, P * eps * m1f]]
+            [
+                dx,
+                [
+                    -lam * m1f + m1,
+                    -lam * m2f + m2,
+                    -lam * yf + y,
+                    beta * P - P**2 * m1f**2 / n2,
+                    P * eps * m1f,
+                ],
+            ]
         )
 
     s0 = np.concatenate([p.initial_state, [0, 0, 0, float(p.filter.initial_covariance), 0]])
-    return solve_ivp(rhs, (0, t_end), s0, method="LSODA", rtol=1e-10, atol=1e-12,
-                     dense_output=True)
+    return solve_ivp(rhs, (0, t_end), s0, method="LSODA", rtol=1e-10, atol=1e-12, dense_output=True)
 
 
 @pytest.mark.slow
 def test_sampled_loop_converges_to_the_continuous_time_loop():
     t_end = 3.0  # inside the first sawtooth period: a smooth reference
-    base = {"simulation.duration": t_end, "compensator.switch_on": 0.0,
-            "noise.state_std": [0.0] * 4, "disturbance.std": 0.0,
-            "friction.smoothing": 1e-2, "metrics.window_start": 0.0}
+    base = {
+        "simulation.duration": t_end,
+        "compensator.switch_on": 0.0,
+        "noise.state_std": [0.0] * 4,
+        "disturbance.std": 0.0,
+        "friction.smoothing": 1e-2,
+        "metrics.window_start": 0.0,
+    }
     sol = None
     errors = []
     for ts in (4e-3, 2e-3, 1e-3, 5e-4):
-        loop = jaxftc.build(jaxftc.Scenario().with_overrides({**base, "simulation.sample_time": ts}))
+        loop = jaxftc.build(
+            jaxftc.Scenario().with_overrides({**base, "simulation.sample_time": ts})
+        )
         if sol is None:
             sol = _continuous_loop(loop, t_end)
             assert sol.success
