@@ -1,0 +1,165 @@
+"""``jaxftc tune`` (entry point ``tuning.cli:add_parser``) and ``python -m tuning``.
+
+Settings come from the scenario TOML's ``[tuning]`` table, ``--set tuning.key=value`` and the
+options below (in increasing precedence); the scenario distribution from its ``[montecarlo]``
+table. Bad input is one line on stderr and exit code 2, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from jaxftc.cli import (
+    EXIT_USAGE,
+    add_scenario_options,
+    enable_dtype,
+    load_scenario_args,
+    provenance,
+    run,
+)
+from jaxftc.scenario import ScenarioError
+
+EXTRA_SECTIONS = ("montecarlo", "tuning")
+
+
+def add_tune_options(parser: argparse.ArgumentParser) -> None:
+    """The options of ``jaxftc tune`` (each also settable as ``--set tuning.<key>=...``)."""
+    add_scenario_options(parser)
+    a = parser.add_argument
+    a("--params", metavar="P1,P2", help="tuned parameters (default filter.beta,filter.lam)")
+    a("--steps", type=int, metavar="N", help="maximum optimiser steps (default 100)")
+    a("--batch", type=int, metavar="B", help="training runs (default 64)")
+    a("--heldout-batch", type=int, metavar="H", help="held-out runs (default 64)")
+    a("--seed", type=int, metavar="S", help="training seeds S, S+1, ... (default 0)")
+    a("--heldout-seed", type=int, metavar="S", help="held-out seeds (default seed + 1000000)")
+    a("--learning-rate", type=float, metavar="LR", help="peak step in log space (default 0.1)")
+    a(
+        "--bound",
+        action="append",
+        default=[],
+        metavar="NAME=LOW,HIGH",
+        help="bounds of one parameter (repeatable; default value/10 .. value*10)",
+    )
+    a(
+        "--objective",
+        metavar="SPEC",
+        help="friction_estimate (default), tracking, control_effort, or weights "
+        "'friction_estimate=1,tracking=10'",
+    )
+    a("--smoothing", type=float, metavar="EPS", help="training friction tanh(v/EPS), m/s (1e-3)")
+    a("--grid", type=int, metavar="N", help="check grid points per axis (default 9; 0 = none)")
+    a(
+        "--no-distribution",
+        action="store_true",
+        help="runs differ by noise and disturbance only (no [montecarlo] draws)",
+    )
+    a("--out", default="out/tune", metavar="DIR", help="output directory")
+    a("--json", action="store_true", help="print tuned.json on stdout")
+    a("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``tune`` subcommand (the ``jaxftc.commands`` entry point)."""
+    p = subparsers.add_parser(
+        "tune",
+        help="tune the filter gains by gradient descent through the closed loop",
+        description=__doc__.split("\n\n")[0],
+    )
+    add_tune_options(p)
+    p.set_defaults(func=cmd_tune)
+    return p
+
+
+def _option_table(args) -> dict:
+    table = {}
+    simple = {
+        "params": args.params,
+        "steps": args.steps,
+        "batch": args.batch,
+        "heldout_batch": args.heldout_batch,
+        "seed": args.seed,
+        "heldout_seed": args.heldout_seed,
+        "learning_rate": args.learning_rate,
+        "objective": args.objective,
+        "smoothing": args.smoothing,
+        "grid": args.grid,
+    }
+    table.update({k: v for k, v in simple.items() if v is not None})
+    if args.no_distribution:
+        table["distribution"] = False
+    bounds = {}
+    for text in args.bound:
+        name, sep, pair = text.partition("=")
+        parts = pair.split(",")
+        try:
+            if not sep or len(parts) != 2:
+                raise ValueError
+            bounds[name.strip()] = [float(parts[0]), float(parts[1])]
+        except ValueError:
+            raise ScenarioError(f"--bound {text!r}: must look like NAME=LOW,HIGH") from None
+    if bounds:
+        table["bounds"] = bounds
+    return table
+
+
+def cmd_tune(args) -> int:
+    """Validate everything, then tune; returns the exit code."""
+    from .config import TuningConfig
+
+    scenario, extras = load_scenario_args(args, EXTRA_SECTIONS)
+    table = dict(extras.get("tuning", {}))
+    options = _option_table(args)
+    if "bounds" in options and isinstance(table.get("bounds"), dict):
+        options["bounds"] = {**table["bounds"], **options["bounds"]}
+    table.update(options)
+    config = TuningConfig.from_table(table)
+    enable_dtype(scenario.simulation.dtype)
+
+    from jaxftc.distribution import Distribution
+
+    from .run import tune
+
+    dist = Distribution.from_table(extras.get("montecarlo")) if config.distribution else None
+    out = Path(args.out)
+    record = provenance(scenario, seed=config.seed)
+    try:
+        report = tune(
+            scenario,
+            config,
+            dist,
+            out,
+            log=None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True)),
+            record=record,
+        )
+    except FloatingPointError as e:  # a failed run at the start: not an input error
+        print(f"jaxftc: tune failed: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(json.loads((out / "tuned.json").read_text()), indent=2))
+    else:
+        h = report["evaluation"]["heldout_exact"]
+        print(
+            "tuned "
+            + ", ".join(f"{k} = {v:.5g}" for k, v in report["tuned"].items())
+            + f"; held-out friction-estimate RMS {h['initial']['friction_estimate_rms']:.4g}"
+            f" -> {h['tuned']['friction_estimate_rms']:.4g} N"
+            f" ({h['friction_estimate_rms_reduction_percent']:.1f} % lower) -> {out}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, as jaxftc does
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def main(argv=None) -> int:
+    """``python -m tuning [options]`` (the options of ``jaxftc tune``)."""
+    parser = _Parser(prog="python -m tuning", description=__doc__.split("\n\n")[0])
+    add_tune_options(parser)
+    args = parser.parse_args(argv)
+    return run(cmd_tune, args)

@@ -1,0 +1,301 @@
+"""Tunable parameters: scenario names mapped to :class:`~jaxftc.ClosedLoop` leaves.
+
+A tuned parameter is named as in the scenario (``filter.forgetting_factor``; the paper's symbols
+``filter.beta`` and ``filter.lam`` are accepted as aliases) and is optimised in log space,
+``z = log(value)``, inside a box ``[log low, log high]``: positivity is built in and the
+optimiser's steps are relative changes, which suits gains that span decades.
+
+The mapping is explicit (:data:`TUNABLE`): a name writes every leaf that :func:`jaxftc.build`
+derives from that scenario field, so ``apply(build(s), {name: v})`` has the same leaves as
+``build(s.with_overrides({name: v}))``. Where the scenario leaves a model-based compensator
+value to "follow" a filter or plant value (``compensator.model_bandwidth`` unset follows
+``filter.bandwidth``, ``model_coulomb``/``model_viscous`` unset follow the plant's friction),
+the tuned value is written there too, exactly as ``build`` would.
+
+Not tunable, and refused with the reason: ``nominal.*`` and ``controller.*`` (they set the LQR
+gain, which ``control.lqr`` computes outside JAX, so no gradient exists), ``friction.smoothing``
+(the surrogate itself: set ``tuning.smoothing``), and anything that is not a positive float.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxftc import ClosedLoop, Scenario, ScenarioError
+
+ALIASES = {
+    "filter.beta": "filter.forgetting_factor",
+    "filter.lam": "filter.bandwidth",
+    "filter.lambda": "filter.bandwidth",
+}
+"""The paper's symbols for the two filter gains (paper Eq. 11-12)."""
+
+# scenario name -> ((LoopParams field, sub-field), ...) always written, and the
+# (LoopParams field, sub-field, scenario field that must be unset) written when that field
+# follows this one in jaxftc.build.
+_Target = tuple[str, str]
+TUNABLE: dict[str, tuple[tuple[_Target, ...], tuple[tuple[str, str, str], ...]]] = {
+    "filter.forgetting_factor": ((("filter", "forgetting_factor"),), ()),
+    "filter.bandwidth": (
+        (("filter", "bandwidth"),),
+        (("model_compensator", "bandwidth", "model_bandwidth"),),
+    ),
+    "filter.initial_covariance": ((("filter", "initial_covariance"),), ()),
+    "filter.max_covariance": ((("filter", "max_covariance"),), ()),
+    "plant.cart_mass": ((("plant", "cart_mass"),), ()),
+    "plant.pole_mass": ((("plant", "pole_mass"),), ()),
+    "plant.pole_length": ((("plant", "pole_length"),), ()),
+    "plant.gravity": ((("plant", "gravity"),), ()),
+    "friction.coulomb": (
+        (("friction", "coulomb"),),
+        (("model_compensator", "coulomb", "model_coulomb"),),
+    ),
+    "friction.static": ((("friction", "static"),), ()),
+    "friction.viscous": (
+        (("friction", "viscous"),),
+        (("model_compensator", "viscous", "model_viscous"),),
+    ),
+    "friction.stribeck_velocity": ((("friction", "stribeck_velocity"),), ()),
+    "friction.lugre_stiffness": ((("friction", "lugre_stiffness"),), ()),
+    "friction.lugre_damping": ((("friction", "lugre_damping"),), ()),
+    "compensator.model_coulomb": ((("model_compensator", "coulomb"),), ()),
+    "compensator.model_viscous": ((("model_compensator", "viscous"),), ()),
+    "compensator.model_bandwidth": ((("model_compensator", "bandwidth"),), ()),
+}
+"""Every supported name, with the :class:`~jaxftc.LoopParams` leaves it writes."""
+
+_REFUSED = {
+    "nominal": "sets the LQR gain, computed by control.lqr outside JAX (no gradient)",
+    "controller": "sets the LQR gain, computed by control.lqr outside JAX (no gradient)",
+    "friction.smoothing": "is the friction surrogate itself; set tuning.smoothing instead",
+}
+
+# The distribution's (jaxftc.distribution) entries that overwrite a tunable leaf: a tuned
+# plant parameter the distribution draws would have no effect on the runs.
+_DRAWN_ABSOLUTE = {
+    "plant.cart_mass": "cart_mass",
+    "plant.pole_mass": "pole_mass",
+    "plant.pole_length": "pole_length",
+}
+_DRAWN_IF_ABSOLUTE = {
+    "friction.coulomb": "coulomb",
+    "friction.static": "static",
+    "friction.viscous": "viscous",
+    "friction.stribeck_velocity": "stribeck_velocity",
+}
+
+
+def canonical(name: str, field: str = "tuning.params") -> str:
+    """The scenario name of a parameter (resolving aliases).
+
+    Raises:
+        ScenarioError: for a name that is not tunable, with the reason or the allowed names.
+    """
+    if not isinstance(name, str):
+        raise ScenarioError(f"{field}: parameter names must be strings, got {name!r}")
+    name = ALIASES.get(name.strip(), name.strip())
+    if name in TUNABLE:
+        return name
+    section = name.split(".", 1)[0]
+    reason = _REFUSED.get(name) or _REFUSED.get(section)
+    if reason is not None:
+        raise ScenarioError(f"{field}: parameter {name!r} cannot be tuned: it {reason}")
+    allowed = ", ".join(list(TUNABLE) + list(ALIASES))
+    raise ScenarioError(f"{field}: unknown parameter {name!r} (allowed: {allowed})")
+
+
+def scenario_value(scenario: Scenario, name: str) -> float:
+    """The value of tunable ``name`` in ``scenario``, resolving "follow" defaults as build does."""
+    section, key = name.split(".")
+    value = getattr(getattr(scenario, section), key)
+    if value is None:  # compensator.model_*: follows the filter or the plant friction
+        follows = {
+            "model_coulomb": scenario.friction.coulomb,
+            "model_viscous": scenario.friction.viscous,
+            "model_bandwidth": scenario.filter.bandwidth,
+        }
+        value = follows[key]
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One tuned parameter.
+
+    Attributes:
+        name: scenario name (``section.key``).
+        initial: starting value (the scenario's, projected into the bounds), SI units.
+        low, high: bounds, ``0 < low < high``, SI units.
+        targets: the ``(LoopParams field, sub-field)`` leaves it writes.
+    """
+
+    name: str
+    initial: float
+    low: float
+    high: float
+    targets: tuple[tuple[str, str], ...]
+
+    @property
+    def label(self) -> str:
+        """Short label for progress lines and plots (``beta``, ``lambda`` for the filter gains)."""
+        return {"filter.forgetting_factor": "beta", "filter.bandwidth": "lambda"}.get(
+            self.name, self.name
+        )
+
+
+@dataclass(frozen=True)
+class ParameterSet:
+    """The tuned parameters, in order (static and hashable: a ``jax.jit`` static argument)."""
+
+    parameters: tuple[Parameter, ...]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(p.label for p in self.parameters)
+
+    @property
+    def initial(self) -> np.ndarray:
+        """Starting values, ``(n,)``, SI units."""
+        return np.array([p.initial for p in self.parameters])
+
+    @property
+    def log_lower(self) -> np.ndarray:
+        return np.log([p.low for p in self.parameters])
+
+    @property
+    def log_upper(self) -> np.ndarray:
+        return np.log([p.high for p in self.parameters])
+
+    def __len__(self) -> int:
+        return len(self.parameters)
+
+    def apply(self, loop: ClosedLoop, values: Array) -> ClosedLoop:
+        """Copy of ``loop`` with the parameters set (works on traced values).
+
+        Args:
+            loop: a built closed loop.
+            values: ``(n,)`` parameter values in SI units, in :attr:`names` order.
+        """
+        params = loop.params
+        changes: dict[str, object] = {}
+        for i, p in enumerate(self.parameters):
+            for field, sub in p.targets:
+                group = changes.get(field, getattr(params, field))
+                leaf = getattr(group, sub)
+                changes[field] = group._replace(**{sub: jnp.asarray(values[i], leaf.dtype)})
+        return loop.replace(**changes)
+
+    def as_dict(self, values) -> dict[str, float]:
+        """``{name: float(value)}``."""
+        return {n: float(v) for n, v in zip(self.names, np.asarray(values), strict=True)}
+
+
+def resolve(
+    scenario: Scenario,
+    names: Sequence[str],
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    bound_factor: float = 10.0,
+    distribution=None,
+) -> ParameterSet:
+    """Validated tuned parameters for ``scenario``.
+
+    Args:
+        scenario: the scenario being tuned (gives the starting values).
+        names: parameter names (aliases allowed); at least one, no duplicates.
+        bounds: ``{name: (low, high)}`` for some of ``names``; the others get
+            ``[value / bound_factor, value * bound_factor]``.
+        bound_factor: ``> 1``, the default half-width of the box in log space.
+        distribution: the :class:`jaxftc.distribution.Distribution` the runs are drawn from
+            (refuses tuning a plant parameter that the distribution overwrites), or ``None``.
+
+    Raises:
+        ScenarioError: unknown or duplicate names, inverted or non-positive bounds, a
+            parameter that is zero or infinite in the scenario (no log), a parameter the
+            distribution overwrites.
+    """
+    if isinstance(names, str) or not names:
+        raise ScenarioError(f"tuning.params = {names!r}: must be a non-empty list of names")
+    canon = [canonical(n) for n in names]
+    for n in canon:
+        if canon.count(n) > 1:
+            raise ScenarioError(f"tuning.params = {list(names)!r}: {n!r} appears twice")
+    given = {}
+    for key, pair in (bounds or {}).items():
+        name = canonical(key, f"tuning.bounds.{key}")
+        if name not in canon:
+            raise ScenarioError(
+                f"tuning.bounds.{key}: not a tuned parameter (tuned: {', '.join(canon)})"
+            )
+        given[name] = _check_bounds(f"tuning.bounds.{key}", pair)
+    out = []
+    for name in canon:
+        _check_not_drawn(name, distribution)
+        value = scenario_value(scenario, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ScenarioError(
+                f"{name} = {value!r}: a tuned parameter must be finite and > 0 in the scenario "
+                "(it is optimised in log space)"
+            )
+        low, high = given.get(name, (value / bound_factor, value * bound_factor))
+        always, follow = TUNABLE[name]
+        targets = list(always)
+        for field, sub, unset in follow:
+            # A follower that is tuned itself is written by its own entry, not this one.
+            if getattr(scenario.compensator, unset) is None and f"compensator.{unset}" not in canon:
+                targets.append((field, sub))
+        out.append(
+            Parameter(
+                name, float(np.clip(value, low, high)), float(low), float(high), tuple(targets)
+            )
+        )
+    return ParameterSet(tuple(out))
+
+
+def _check_bounds(field: str, pair) -> tuple[float, float]:
+    ok = (
+        isinstance(pair, (list, tuple))
+        and len(pair) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair)
+    )
+    if not ok:
+        raise ScenarioError(f"{field} = {pair!r}: must be [low, high], two numbers")
+    low, high = float(pair[0]), float(pair[1])
+    pair = [low, high]
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise ScenarioError(f"{field} = {pair!r}: bounds must be finite")
+    if not low > 0:
+        raise ScenarioError(f"{field} = {pair!r}: low must be > 0 (log-space optimisation)")
+    if not low < high:
+        raise ScenarioError(f"{field} = {pair!r}: low must be below high (bounds are inverted)")
+    return low, high
+
+
+def _check_not_drawn(name: str, distribution) -> None:
+    if distribution is None:
+        return
+    if name in _DRAWN_ABSOLUTE:
+        entry = _DRAWN_ABSOLUTE[name]
+        if distribution[entry].family != "scenario":
+            raise ScenarioError(
+                f"tuning.params: {name!r} is overwritten by the distribution "
+                f"(montecarlo.{entry} is drawn around the nominal model); tuning it has no "
+                f'effect (set montecarlo.{entry} = {{family = "scenario"}} to tune it)'
+            )
+    if name in _DRAWN_IF_ABSOLUTE:
+        entry = _DRAWN_IF_ABSOLUTE[name]
+        d = distribution[entry]
+        if d.family != "scenario" and not d.relative:
+            raise ScenarioError(
+                f"tuning.params: {name!r} is overwritten by the distribution "
+                f"(montecarlo.{entry} is drawn in absolute terms); tuning it has no effect"
+            )

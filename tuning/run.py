@@ -1,0 +1,302 @@
+"""A complete tuning run: optimise, evaluate honestly, check on a grid, write the outputs.
+
+1. Optimise the objective (:mod:`tuning.objective`) on the training batch with the smooth
+   friction surrogate ``sign(v) -> tanh(v / eps)`` (:mod:`tuning.optimize`).
+2. Evaluate the initial (the scenario's: the paper's ``beta = 12``, ``lambda = 8.8`` by default)
+   and the tuned values with the *exact* friction (``smoothing = 0``) on the training batch and
+   on a held-out batch of different seeds (and so of different scenario draws).
+3. Grid search the same (training, smooth) objective over the first two parameters' bounds:
+   the tuned objective should be within 2 % of the grid's best point (or below it).
+4. Write ``tuned.json``, ``loss_curve.png``, ``landscape.png`` and ``tuned.toml`` (the scenario
+   with the tuned values, exact friction, which ``jaxftc simulate --config`` reads).
+
+Why ``eps = 1e-3 m/s`` by default: it must be small against the velocities where the friction
+changes shape (the Stribeck velocity ``vs = 0.02 m/s``, which is also the sawtooth's cart
+speed), so the surrogate is the real friction except within a few ``eps`` of ``v = 0``; and it
+must not make the plant too stiff for RK4 at 1 ms: ``dF/dv = Fs / eps`` at ``v = 0`` gives the
+cart a velocity time constant ``M eps / Fs`` (2.75 ms for ``M = 1.1 kg``, ``Fs = 0.4 N``), and
+RK4 is stable for ``h / tau < 2.78``, so ``eps`` above ~1.4e-4 m/s at ``h = 1 ms`` (for the
+default distribution's friction, up to twice ``Fs``: ~2.8e-4). ``1e-3`` leaves a factor of
+3.6 or more; its bias is measured, not assumed: the exact-friction evaluation is reported
+next to the smooth objective.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxftc import Scenario, build
+from jaxftc.provenance import atomic_write_bytes, write_json
+
+from . import grid as grid_mod
+from . import objective as obj
+from . import plots
+from .config import TERMS, TuningConfig
+from .optimize import Result, minimize
+from .parameters import ParameterSet, resolve
+
+GRID_TOLERANCE = 0.02
+"""The tuned objective must be within 2 % of the grid's best point."""
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def tune(
+    scenario: Scenario,
+    config: TuningConfig,
+    distribution=None,
+    out: str | Path | None = None,
+    log: Callable[[str], None] | None = _stderr,
+    record: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run steps 1-4 of the module docstring.
+
+    Args:
+        scenario: validated scenario (its friction smoothing is replaced: ``config.smoothing``
+            for training, 0 for evaluation).
+        config: validated settings.
+        distribution: a :class:`jaxftc.distribution.Distribution` (``None``: runs differ
+            only by their noise and disturbance).
+        out: output directory (created); ``None`` writes nothing.
+        log: progress sink (one line per call); ``None`` for silence.
+        record: extra entries for ``tuned.json`` (provenance).
+
+    Returns:
+        The content of ``tuned.json`` (plain Python values).
+    """
+    say = log or (lambda _: None)
+    dist = distribution if config.distribution else None
+    bounds = {n: (lo, hi) for n, lo, hi in config.bounds}
+    params = resolve(scenario, config.params, bounds, config.bound_factor, dist)
+    objective = obj.Objective(params, config.weights, dist, config.remat)
+    train_loop = build(scenario.with_overrides({"friction.smoothing": config.smoothing}))
+    exact_loop = build(scenario.with_overrides({"friction.smoothing": 0.0}))
+    train_keys = obj.run_keys(config.training_seeds)
+    held_keys = obj.run_keys(config.heldout_seeds)
+    dtype = train_loop.params.sample_time.dtype
+    timing: dict[str, float] = {}
+
+    # 1. optimise
+    say(
+        f"tuning {', '.join(params.names)}: batch {config.batch} x "
+        f"{scenario.simulation.duration:g} s, objective window {list(scenario.window)} s, "
+        f"smoothing {config.smoothing:g} m/s, "
+        f"{'distribution' if dist is not None else 'fixed scenario'}"
+    )
+    t_start = time.perf_counter()
+    last = [t_start]
+
+    def value_and_grad(z):
+        return obj.value_and_grad(jnp.asarray(z, dtype), objective, train_loop, train_keys)
+
+    def progress(s):
+        now = time.perf_counter()
+        pairs = zip(params.labels, np.exp(s.log_values), strict=True)
+        values = "  ".join(f"{lab} {v:.5g}" for lab, v in pairs)
+        flag = "" if s.accepted else "  (rejected: non-finite)"
+        say(
+            f"step {s.step:4d}/{config.steps}  J {s.loss:.6g}  {values}  "
+            f"|g| {s.grad_norm:.3g}  [{now - last[0]:.1f} s]{flag}"
+        )
+        last[0] = now
+
+    result = minimize(
+        value_and_grad,
+        np.log(params.initial),
+        params.log_lower,
+        params.log_upper,
+        config,
+        progress,
+    )
+    timing["optimise_s"] = time.perf_counter() - t_start
+    initial = params.initial
+    tuned = np.exp(result.log_values)
+    say(f"stopped after {result.history[-1].step} steps: {result.reason}")
+
+    # 2. honest evaluation
+    t0 = time.perf_counter()
+
+    def evaluate(values, loop, keys):
+        _, metrics = obj.evaluate(objective, jnp.asarray(values, dtype), loop, keys)
+        return jax.tree.map(np.asarray, metrics)
+
+    runs = {}
+    for where, loop, keys in (
+        ("training_smooth", train_loop, train_keys),
+        ("training_exact", exact_loop, train_keys),
+        ("heldout_exact", exact_loop, held_keys),
+    ):
+        runs[where] = {
+            "initial": evaluate(initial, loop, keys),
+            "tuned": evaluate(tuned, loop, keys),
+        }
+    evaluation = {
+        where: {which: obj.summary(objective, m) for which, m in pair.items()}
+        for where, pair in runs.items()
+    }
+    for pair in evaluation.values():
+        pair["objective_reduction_percent"] = _reduction(
+            pair["initial"]["objective"], pair["tuned"]["objective"]
+        )
+        pair["friction_estimate_rms_reduction_percent"] = _reduction(
+            pair["initial"]["friction_estimate_rms"], pair["tuned"]["friction_estimate_rms"]
+        )
+    evaluation["heldout_exact"]["paired"] = _paired(
+        runs["heldout_exact"]["initial"].friction_estimate_rmse,
+        runs["heldout_exact"]["tuned"].friction_estimate_rmse,
+    )
+    timing["evaluate_s"] = time.perf_counter() - t0
+    h = evaluation["heldout_exact"]
+    say(
+        f"held-out ({config.heldout_batch} runs, exact friction): friction-estimate RMS "
+        f"{h['initial']['friction_estimate_rms']:.4g} N (initial) -> "
+        f"{h['tuned']['friction_estimate_rms']:.4g} N (tuned), "
+        f"{h['friction_estimate_rms_reduction_percent']:.1f} % lower"
+    )
+
+    # 3. grid check
+    grid_record = None
+    grid = None
+    if config.grid:
+        t0 = time.perf_counter()
+
+        def grid_loss(values):
+            j, _ = obj.evaluate(objective, jnp.asarray(values, dtype), train_loop, train_keys)
+            return float(j)
+
+        def grid_progress(done, total, j):
+            if done == 1 or done == total or done % max(1, total // 10) == 0:
+                say(f"grid {done}/{total}  J {j:.6g}  [{time.perf_counter() - t0:.1f} s]")
+
+        grid = grid_mod.search(grid_loss, params, config.grid, tuned, grid_progress)
+        timing["grid_s"] = time.perf_counter() - t0
+        gap = (result.loss - grid.best_loss) / grid.best_loss
+        grid_record = {
+            "parameters": list(grid.names),
+            "axes": [a.tolist() for a in grid.axes],
+            "objective": grid.loss.tolist(),
+            "best": params.as_dict(grid.best_values),
+            "best_objective": grid.best_loss,
+            "tuned_objective": result.loss,
+            "tuned_minus_best_percent": 100.0 * gap,
+            "tuned_within_2_percent": bool(gap <= GRID_TOLERANCE),
+            "heldout_exact_at_best": obj.summary(
+                objective, evaluate(grid.best_values, exact_loop, held_keys)
+            ),
+        }
+        say(
+            f"grid best J {grid.best_loss:.6g} at "
+            + ", ".join(f"{k} {v:.4g}" for k, v in grid_record["best"].items())
+            + f"; tuned J {result.loss:.6g} ({100 * gap:+.2f} %)"
+        )
+
+    report: dict[str, Any] = dict(record or {})
+    report.update(
+        {
+            "tuned": params.as_dict(tuned),
+            "initial": params.as_dict(initial),
+            "bounds": {p.name: [p.low, p.high] for p in params.parameters},
+            "objective": {
+                "weights": dict(zip(TERMS, config.weights, strict=True)),
+                "window_s": list(scenario.window),
+                "definition": "sum of weight x batch mean of per-run mean square over the window",
+            },
+            "evaluation": evaluation,
+            "grid": grid_record,
+            "optimisation": _optimisation(result, params),
+            "settings": config.to_dict(),
+            "friction_smoothing_m_per_s": {"training": config.smoothing, "evaluation": 0.0},
+            "distribution": None if dist is None else dist.to_dict(),
+            "seeds": {
+                "training": config.training_seeds,
+                "heldout": config.heldout_seeds,
+                "derivation": "run seed s: (noise key, draw key) = "
+                "jax.random.split(jax.random.key(s))",
+            },
+            "horizon": {
+                "duration_s": scenario.simulation.duration,
+                "sample_time_s": scenario.simulation.sample_time,
+                "steps_per_run": scenario.n_steps,
+            },
+            "timing_s": timing,
+        }
+    )
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {
+            "json": "tuned.json",
+            "loss_curve": "loss_curve.png",
+            "scenario": "tuned.toml",
+        }
+        plots.loss_curve(
+            result,
+            out / files["loss_curve"],
+            {
+                "baseline": evaluation["heldout_exact"]["initial"]["objective"],
+                "tuned": evaluation["heldout_exact"]["tuned"]["objective"],
+            },
+        )
+        if grid is not None:
+            files["landscape"] = "landscape.png"
+            plots.landscape(grid, params, result, out / files["landscape"], initial)
+        atomic_write_bytes(out / files["scenario"], tuned_toml(scenario, params, tuned).encode())
+        report["files"] = files
+        write_json(out / files["json"], report)
+    return report
+
+
+def tuned_toml(scenario: Scenario, params: ParameterSet, values) -> str:
+    """The scenario with the tuned values, as TOML that ``jaxftc simulate --config`` reads."""
+    tuned = scenario.with_overrides(params.as_dict(values))
+    head = ["# Scenario tuned by `jaxftc tune` (see tuned.json next to this file):"]
+    head += [f"#   {n} = {v!r}" for n, v in params.as_dict(values).items()]
+    return "\n".join(head) + "\n\n" + tuned.to_toml()
+
+
+def _reduction(before: float, after: float) -> float:
+    return 100.0 * (before - after) / before
+
+
+def _paired(before: np.ndarray, after: np.ndarray) -> dict[str, float]:
+    """Per-run comparison (same seeds): mean difference with its standard error."""
+    d = np.asarray(before) - np.asarray(after)
+    n = d.size
+    se = float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    return {
+        "runs": int(n),
+        "runs_improved": int(np.sum(d > 0)),
+        "mean_rmse_reduction_N": float(np.mean(d)),
+        "standard_error_N": se,
+    }
+
+
+def _optimisation(result: Result, params: ParameterSet) -> dict[str, Any]:
+    return {
+        "steps_taken": result.history[-1].step,
+        "converged": result.converged,
+        "reason": result.reason,
+        "initial_objective": result.initial_loss,
+        "tuned_objective": result.loss,
+        "history": [
+            {
+                "step": s.step,
+                "objective": s.loss,
+                "values": params.as_dict(np.exp(s.log_values)),
+                "grad_norm_relative": s.grad_norm,
+                "projected_grad_norm_relative": s.projected_grad_norm,
+                "accepted": s.accepted,
+            }
+            for s in result.history
+        ],
+    }
