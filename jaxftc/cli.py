@@ -114,10 +114,18 @@ def _cmd_simulate(args) -> int:
     )
     write_json(out / "summary.json", summary)
     plots.trajectory(traj, scenario, out / "trajectory.png")
+    m = summary["metrics"]
+    if m["nonfinite"] or m["diverged"]:
+        why = "went non-finite" if m["nonfinite"] else "passed the divergence limits"
+        hint = (
+            " (LuGre is stiff: raise simulation.substeps)"
+            if scenario.friction.model == "lugre"
+            else ""
+        )
+        print(f"jaxftc: warning: the run {why} and was frozen there{hint}", file=sys.stderr)
     if args.json:
         print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
     else:
-        m = summary["metrics"]
         print(
             f"tracking RMSE {m['tracking_rmse']:.4g} m, friction-estimate RMSE "
             f"{m['friction_estimate_rmse']:.4g} N, max |theta| {m['max_abs_angle']:.3g} rad "

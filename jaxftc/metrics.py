@@ -2,7 +2,7 @@
 
 All window metrics are over ``window_start <= t < window_stop`` (the scenario's ``[metrics]``;
 by default the compensated part ``[switch_on, duration)``). ``tracking_rmse_before`` is over
-``t < switch_on`` (NaN when that is empty).
+``t < switch_on``. A window with no sample (empty, or the run failed before it) gives NaN.
 """
 
 from __future__ import annotations
@@ -72,7 +72,8 @@ def accumulate(
 
 
 def finalize(acc: Accumulator, diverged: Array, nonfinite: Array) -> Metrics:
-    n = jnp.maximum(acc.n, 1.0)
+    # An empty window (or a run that failed before it) has no RMSE: NaN, never a fake 0.
+    n = jnp.where(acc.n > 0, acc.n, jnp.nan)
     nb = jnp.where(acc.n_before > 0, acc.n_before, jnp.nan)
     return Metrics(
         tracking_rmse=jnp.sqrt(acc.tracking_sq / n),

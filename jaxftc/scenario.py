@@ -17,6 +17,8 @@ from typing import Any
 
 from . import friction as _friction
 
+LUGRE_MAX_SPEED = 0.5  # m/s: cart speed up to which the LuGre integration must be stable
+
 
 class ScenarioError(ValueError):
     """A configuration value is invalid; the message names the field, the value and the rule."""
@@ -94,7 +96,7 @@ class Friction:
     viscous: float = _nonneg(0.6, "Fv, N s/m")
     stribeck_velocity: float = _pos(0.02, "vs, m/s")
     smoothing: float = _nonneg(0.0, "eps: sign(v) -> tanh(v/eps) when > 0 (gradients), m/s")
-    lugre_stiffness: float = _pos(1e4, "LuGre sigma0, N/m (needs substeps >= 10 at 1 ms)")
+    lugre_stiffness: float = _pos(1e4, "LuGre sigma0, N/m (stiff: needs substeps >= 8 at 1 ms)")
     lugre_damping: float = _nonneg(100.0, "LuGre sigma1, N s/m")
 
 
@@ -396,6 +398,19 @@ def _check_consistency(s: Scenario) -> None:
             f"simulation.duration = {sim.duration!r}: must be a whole number of sample times "
             f"(sample_time = {sim.sample_time!r})"
         )
+    fr = s.friction
+    if fr.model == "lugre":
+        # Explicit RK4 on the bristle state dz/dt = v - sigma0 |v| z / g(v) is stable while
+        # h sigma0 |v| / g(v) < 2.78; we ask for it up to |v| = LUGRE_MAX_SPEED with a margin.
+        h_max = 2.5 * max(min(fr.coulomb, fr.static), 1e-9) / (fr.lugre_stiffness * LUGRE_MAX_SPEED)
+        need = math.ceil(sim.sample_time / h_max)
+        if sim.substeps < need:
+            raise ScenarioError(
+                f"simulation.substeps = {sim.substeps!r}: friction.model = 'lugre' with "
+                f"lugre_stiffness = {fr.lugre_stiffness!r} needs substeps >= {need} at "
+                f"sample_time = {sim.sample_time!r} (RK4 stability of the bristle state up to "
+                f"|v| = {LUGRE_MAX_SPEED} m/s)"
+            )
     if s.compensator.switch_on > sim.duration:
         raise ScenarioError(
             f"compensator.switch_on = {s.compensator.switch_on!r}: must be <= simulation.duration"

@@ -25,6 +25,7 @@ def test_toml_round_trip_and_overrides(tmp_path):
     s = Scenario().with_overrides(
         [
             "friction.model=lugre",
+            "simulation.substeps=8",
             "filter.max_covariance=500",
             "noise.state_std=[0, 0, 0, 0]",
             "metrics.window_start=5",
@@ -70,6 +71,11 @@ def test_parse_override_reads_toml_and_bare_strings():
         ("metrics.window_start=40", r"metrics\.window_start = 40\.0: must be below"),
         ("compensator.kind=true", r"compensator\.kind = True: must be a string"),
         ("filter", r"override 'filter' must look like section\.key=value"),
+        (
+            "friction.model=lugre",
+            r"simulation\.substeps = 1: friction\.model = 'lugre' with "
+            r"lugre_stiffness = 10000\.0 needs substeps >= 8",
+        ),
     ],
 )
 def test_bad_values_raise_one_line_naming_the_field(override, message):
