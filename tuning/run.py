@@ -10,15 +10,16 @@
 4. Write ``tuned.json``, ``loss_curve.png``, ``landscape.png`` and ``tuned.toml`` (the scenario
    with the tuned values, exact friction, which ``jaxftc simulate --config`` reads).
 
-Why ``eps = 1e-3 m/s`` by default: it must be small against the velocities where the friction
-changes shape (the Stribeck velocity ``vs = 0.02 m/s``, which is also the sawtooth's cart
-speed), so the surrogate is the real friction except within a few ``eps`` of ``v = 0``; and it
-must not make the plant too stiff for RK4 at 1 ms: ``dF/dv = Fs / eps`` at ``v = 0`` gives the
-cart a velocity time constant ``M eps / Fs`` (2.75 ms for ``M = 1.1 kg``, ``Fs = 0.4 N``), and
-RK4 is stable for ``h / tau < 2.78``, so ``eps`` above ~1.4e-4 m/s at ``h = 1 ms`` (for the
-default distribution's friction, up to twice ``Fs``: ~2.8e-4). ``1e-3`` leaves a factor of
-3.6 or more; its bias is measured, not assumed: the exact-friction evaluation is reported
-next to the smooth objective.
+Why ``eps = 1e-3 m/s`` by default (measured by ``python -m tuning.smoothing``): it must be
+small against the velocities where the friction changes shape (the Stribeck velocity
+``vs = 0.02 m/s``, which is also the sawtooth's cart speed), so that the surrogate is the real
+friction outside a narrow band around ``v = 0``; and not so small that the slope ``Fs / eps`` at
+``v = 0`` is too stiff for RK4 at 1 ms (the cart's velocity time constant ``M eps / Fs`` is
+2.75 ms at 1e-3 and 0.275 ms at 1e-4, past RK4's stability limit ``h / tau = 2.78``): there the
+surrogate chatters like the exact sign and the objective becomes rough (at 1e-4 the gradient
+and central differences with a 0.1 % step disagree by 26 %; at 1e-3 by 2e-6; with the exact
+sign the gradient is wrong by a factor of 25). The bias of the surrogate is measured, not
+assumed: the exact-friction evaluation is reported next to the smooth objective.
 """
 
 from __future__ import annotations
