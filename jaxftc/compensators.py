@@ -27,11 +27,24 @@ class ModelCompensatorParams(NamedTuple):
     smoothing: Array  # eps of sign(v) -> tanh(v/eps); 0 = exact
 
 
+def model_velocity_decay(p: ModelCompensatorParams, sample_time: Array) -> Array:
+    """Per-sample decay ``exp(-lam T)`` of the velocity low-pass (compute once per rollout)."""
+    return jnp.exp(-p.bandwidth * sample_time)
+
+
 def model_velocity_update(
-    filtered: Array, measured: Array, p: ModelCompensatorParams, sample_time: Array
+    filtered: Array,
+    measured: Array,
+    p: ModelCompensatorParams,
+    sample_time: Array,
+    decay: Array | None = None,
 ) -> Array:
-    """One sample of the unity-gain low-pass ``lam/(s+lam)`` (exact for a held input)."""
-    decay = jnp.exp(-p.bandwidth * sample_time)
+    """One sample of the unity-gain low-pass ``lam/(s+lam)`` (exact for a held input).
+
+    ``decay`` is :func:`model_velocity_decay`, when the caller has it already.
+    """
+    if decay is None:
+        decay = model_velocity_decay(p, sample_time)
     return decay * filtered + (1.0 - decay) * measured
 
 

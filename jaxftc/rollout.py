@@ -62,6 +62,22 @@ class LoopConfig:
     reference: str
     n_steps: int
     substeps: int
+    noise_stream: str = "block"
+    """How the key becomes noise: ``"block"`` draws the whole ``(n_steps, 4)`` noise and
+    ``(n_steps,)`` torque arrays up front; ``"per_step"`` draws sample ``k``'s five values from
+    ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, about 20 % faster on CPU,
+    and the noise at sample ``k`` does not depend on the horizon). Both are white Gaussian
+    with the configured std, drawn in float32 for every dtype; they are different realisations.
+    """
+
+    def __post_init__(self):
+        if self.noise_stream not in NOISE_STREAMS:
+            raise ValueError(
+                f"noise_stream {self.noise_stream!r} is not one of {', '.join(NOISE_STREAMS)}"
+            )
+
+
+NOISE_STREAMS = ("block", "per_step")
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["config"])
@@ -178,38 +194,58 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
     return ClosedLoop(config, params)
 
 
-def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: Array, u: Array, d: Array) -> Array:
+def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> tuple:
+    # The state as a tuple of scalars, not a (5,) vector: under vmap each component is then a
+    # contiguous batch array, and XLA fuses the stages without gathers or concatenations.
     x, z = w[:4], w[4]
     f = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
     dz = friction.friction_state_rate(cfg.friction_model, x[1], z, p.friction)
-    return jnp.concatenate([plant.vector_field(x, u, f, d, p.plant), dz[None]])
+    return (*plant.vector_field_components(x, u, f, d, p.plant), dz)
 
 
-def rk4_step(rhs, w: Array, h: Array) -> Array:
-    """One classical Runge-Kutta step of ``dw/dt = rhs(w)``."""
+def rk4_step(rhs, w, h: Array):
+    """One classical Runge-Kutta step of ``dw/dt = rhs(w)``; ``w`` is an array or a pytree."""
+
+    def axpy(a, b, s):
+        return jax.tree.map(lambda ai, bi: ai + s * bi, a, b)
+
     k1 = rhs(w)
-    k2 = rhs(w + 0.5 * h * k1)
-    k3 = rhs(w + 0.5 * h * k2)
-    k4 = rhs(w + h * k3)
-    return w + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k2 = rhs(axpy(w, k1, 0.5 * h))
+    k3 = rhs(axpy(w, k2, 0.5 * h))
+    k4 = rhs(axpy(w, k3, h))
+    return jax.tree.map(
+        lambda wi, a, b, c, e: wi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e), w, k1, k2, k3, k4
+    )
 
 
-def integrate_plant(cfg: LoopConfig, p: LoopParams, w: Array, u: Array, d: Array) -> Array:
-    """Plant state and friction state ``w = [x, z]`` after one sample, ``cfg.substeps`` RK4."""
+def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
+    """Plant state and friction state ``w = [x, z]`` after one sample, ``cfg.substeps`` RK4.
+
+    ``w`` is a ``(5,)`` array (returns one) or a tuple of five scalars (returns a tuple).
+    """
+    stacked = not isinstance(w, tuple)
+    v = tuple(w[j] for j in range(5)) if stacked else w
     h = p.sample_time / cfg.substeps
 
-    def rhs(v):
-        return _plant_rhs(cfg, p, v, u, d)
+    def rhs(y):
+        return _plant_rhs(cfg, p, y, u, d)
 
     if cfg.substeps <= 4:
         for _ in range(cfg.substeps):
-            w = rk4_step(rhs, w, h)
-        return w
-    return jax.lax.fori_loop(0, cfg.substeps, lambda _, v: rk4_step(rhs, v, h), w)
+            v = rk4_step(rhs, v, h)
+    else:
+        v = jax.lax.fori_loop(0, cfg.substeps, lambda _, y: rk4_step(rhs, y, h), v)
+    return jnp.stack(v) if stacked else v
+
+
+def _lie_derivative(output, field, x: tuple, params) -> Array:
+    # nlga.lie_derivative on a state given as a tuple of scalars (see _plant_rhs for why).
+    v = field(x, params)
+    return jax.jvp(lambda z: output(z, params), (x,), (tuple(v[j] for j in range(len(x))),))[1]
 
 
 class _Carry(NamedTuple):
-    w: Array  # [x (4), z]
+    w: tuple  # (x1, x2, x3, x4, z), scalars
     filter: af.FilterState
     model_velocity: Array
     acc: object
@@ -225,49 +261,67 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
         )
     dtype = p.sample_time.dtype
     n = cfg.n_steps
-    k_noise, k_dist = jax.random.split(key)
-    # Drawn in float32 whatever the dtype, so float32 and float64 runs of one key see the same
-    # noise and disturbance (the per-run comparison between dtypes is then meaningful).
-    noise = jax.random.normal(k_noise, (n, 4), jnp.float32).astype(dtype) * p.noise_std[None, :]
-    torque = jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std
     times = jnp.arange(n, dtype=dtype) * p.sample_time
+    per_step = cfg.noise_stream == "per_step"
+    if per_step:
+        noise_inputs = (jnp.arange(n, dtype=jnp.uint32),)
+    else:
+        k_noise, k_dist = jax.random.split(key)
+        # Drawn in float32 whatever the dtype, so float32 and float64 runs of one key see the
+        # same noise and disturbance (the per-run comparison between dtypes is then meaningful).
+        noise = jax.random.normal(k_noise, (n, 4), jnp.float32).astype(dtype)
+        noise_inputs = (
+            noise * p.noise_std[None, :],
+            jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std,
+        )
     coeffs = af.discretize(p.filter, p.sample_time)
+    model_decay = compensators.model_velocity_decay(p.model_compensator, p.sample_time)
     out = CART_POLE_OUTPUT
+    system = out.system
     zero = jnp.zeros((), dtype)
 
     def step(c: _Carry, inputs):
-        t, noise_k, d_k = inputs
+        if per_step:
+            t, k = inputs
+            draw = jax.random.normal(jax.random.fold_in(key, k), (5,), jnp.float32).astype(dtype)
+            noise_k, d_k = draw[:4] * p.noise_std, draw[4] * p.disturbance_std
+        else:
+            t, noise_k, d_k = inputs
         x, z = c.w[:4], c.w[4]
-        xm = x + noise_k
+        xm = tuple(x[j] + noise_k[j] for j in range(4))
         r = reference.position(cfg.reference, t, p.reference)
-        x_ref = jnp.stack([r, zero, zero, zero])
-        u_lqr = -jnp.dot(p.gain, xm - x_ref)
+        u_lqr = -(
+            p.gain[0] * (xm[0] - r) + p.gain[1] * xm[1] + p.gain[2] * xm[2] + p.gain[3] * xm[3]
+        )
         f_nlga = af.friction_estimate(c.filter)
         v_model = compensators.model_velocity_update(
-            c.model_velocity, xm[1], p.model_compensator, p.sample_time
+            c.model_velocity, xm[1], p.model_compensator, p.sample_time, decay=model_decay
         )
         f_model = compensators.model_friction(v_model, p.model_compensator)
         f_true = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
         on = t >= p.switch_on
         f_comp = jnp.where(on, compensators.select(p.compensator, f_nlga, f_model, f_true), zero)
         u = u_lqr + f_comp
-        filt = af.update(
-            c.filter,
-            plant.horizontal_momentum_velocity(xm, p.nominal),
-            out.m1(xm, p.nominal),
-            out.m2(xm, u, p.nominal),
-            coeffs,
+        # M1, M2 of the generic design (paper Eq. 14-15), by forward-mode autodiff.
+        m1 = _lie_derivative(out.output, system.fault_field, xm, p.nominal)
+        m2 = (
+            _lie_derivative(out.output, system.drift, xm, p.nominal)
+            + _lie_derivative(out.output, system.input_field, xm, p.nominal) * u
         )
+        filt = af.update(c.filter, out.output(xm, p.nominal), m1, m2, coeffs)
         w_next = integrate_plant(cfg, p, c.w, u, d_k)
         # A failed run is frozen where it failed, so one bad run cannot poison a batch.
-        nonfinite = c.nonfinite | ~jnp.all(jnp.isfinite(w_next))
+        finite = jnp.isfinite(w_next[0])
+        for wi in w_next[1:]:
+            finite = finite & jnp.isfinite(wi)
+        nonfinite = c.nonfinite | ~finite
         diverged = (
             c.diverged
             | (jnp.abs(x[2]) > p.divergence_angle)
             | (jnp.abs(x[0]) > p.divergence_position)
         )
         failed = nonfinite | diverged
-        w_next = jnp.where(failed, c.w, w_next)
+        w_next = tuple(jnp.where(failed, a, b) for a, b in zip(c.w, w_next, strict=True))
         acc = accumulate(
             c.acc,
             in_window=(t >= p.window_start) & (t < p.window_stop) & ~failed,
@@ -282,15 +336,25 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
         if not record:
             return carry, None
         return carry, Trajectory(
-            t, x, xm, r, u, f_true, f_nlga, f_model, f_comp, d_k, c.filter.covariance
+            t,
+            jnp.stack(x),
+            jnp.stack(xm),
+            r,
+            u,
+            f_true,
+            f_nlga,
+            f_model,
+            f_comp,
+            d_k,
+            c.filter.covariance,
         )
 
-    w0 = jnp.concatenate([p.initial_state, jnp.zeros((1,), dtype)])
+    w0 = tuple(p.initial_state[j] for j in range(4)) + (zero,)
     false = jnp.zeros((), bool)
     carry0 = _Carry(w0, af.init(p.filter), zero, accumulator(dtype), false, false)
     # Rematerialising the step keeps only the carry per step for the backward pass.
     body = jax.checkpoint(step) if remat else step
-    inputs = (times, noise, torque)
+    inputs = (times, *noise_inputs)
     if record and every > 1:
         blocks = jax.tree.map(lambda a: a.reshape((n // every, every) + a.shape[1:]), inputs)
 
