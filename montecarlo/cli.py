@@ -1,0 +1,123 @@
+"""``jaxftc montecarlo`` (and ``python -m montecarlo``): the robustness Monte Carlo.
+
+Multi-host: start the same command on every host with ``--coordinator HOST:PORT
+--num-processes P --process-id I`` (``jax.distributed.initialize``); every process computes its
+shard of each chunk, process 0 writes the outputs. Without these options the run uses the
+local devices only (on CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` gives K).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from jaxftc.cli import EXIT_USAGE, add_scenario_options, enable_dtype, load_scenario_args
+from jaxftc.cli import run as run_cli
+
+from . import config as _config
+
+DEFAULT_OUT = "out/montecarlo"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_scenario_options(p)
+    p.add_argument("--runs", type=int, default=None, metavar="N", help="runs (default 1000)")
+    p.add_argument("--chunk-size", type=int, default=None, metavar="C", help="runs per chunk")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="root seed")
+    p.add_argument("--dtype", choices=("float32", "float64"), default=None)
+    p.add_argument("--out", default=None, metavar="DIR", help=f"output (default {DEFAULT_OUT})")
+    p.add_argument("--resume", default=None, metavar="DIR", help="complete the run in DIR")
+    p.add_argument("--json", action="store_true", help="print the summary on stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed")
+    p.add_argument("--num-processes", type=int, default=None, metavar="P")
+    p.add_argument("--process-id", type=int, default=None, metavar="I")
+
+
+def add_parser(subparsers) -> None:
+    """Entry point of the ``jaxftc.commands`` group: adds ``montecarlo``."""
+    p = subparsers.add_parser(
+        "montecarlo", help="robustness Monte Carlo: paired compensators over sampled scenarios"
+    )
+    add_arguments(p)
+    p.set_defaults(func=command)
+
+
+def resolve(args) -> tuple[_config.MonteCarloConfig, str, bool]:
+    """``(config, directory, resume)`` from the arguments, validated (ScenarioError)."""
+    from jaxftc import ScenarioError
+
+    for flag, value in (("--runs", args.runs), ("--chunk-size", args.chunk_size)):
+        if value is not None and value <= 0:
+            raise ScenarioError(f"{flag} = {value}: must be an integer >= 1")
+    if args.seed is not None and args.seed < 0:
+        raise ScenarioError(f"--seed = {args.seed}: must be an integer >= 0")
+    if args.resume and args.out and args.out != args.resume:
+        raise ScenarioError(f"--out {args.out!r} and --resume {args.resume!r}: give one directory")
+    explicit = bool(
+        args.config or args.overrides or args.runs or args.chunk_size or args.seed is not None
+    ) or (args.dtype is not None)
+    if args.resume and not explicit:
+        from pathlib import Path
+
+        stored = Path(args.resume) / "config.toml"
+        if not stored.exists():
+            raise ScenarioError(f"--resume {args.resume!r}: no Monte Carlo there (no config.toml)")
+        return _config.from_toml_file(stored), args.resume, True
+    scenario, extras = load_scenario_args(args, extra_sections=("montecarlo",))
+    cfg = _config.from_tables(
+        scenario,
+        extras.get("montecarlo"),
+        runs=args.runs,
+        chunk_size=args.chunk_size,
+        seed=args.seed,
+        dtype=args.dtype,
+    )
+    return cfg, args.resume or args.out or DEFAULT_OUT, bool(args.resume)
+
+
+def command(args) -> int:
+    cfg, directory, resume = resolve(args)
+    enable_dtype(cfg.dtype)
+    if args.coordinator or args.num_processes:
+        import jax
+
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+    from .runner import run
+
+    summary = run(cfg, directory, resume=resume, progress=not args.no_progress)
+    import jax
+
+    if jax.process_index() != 0:
+        return 0
+    if args.json:
+        from pathlib import Path
+
+        print(Path(directory, "summary.json").read_text(), end="")
+    else:
+        per = summary["compensators"]
+        line = ", ".join(
+            f"{c} {per[c]['tracking_rmse']['median']:.4g} m ({per[c]['failure_rate']:.1%} failed)"
+            for c in per
+        )
+        print(f"median tracking RMSE: {line} -> {directory}", file=sys.stderr)
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, like every other bad input
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def main(argv=None) -> int:
+    parser = _Parser(prog="python -m montecarlo", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_cli(command, args)
+
+
+__all__ = ["add_parser", "command", "main"]

@@ -1,0 +1,183 @@
+"""The Monte Carlo configuration: the ``[montecarlo]`` table, validated, and its identity on disk.
+
+Settings of the ``[montecarlo]`` table (every other key of the table is a parameter distribution,
+see :mod:`jaxftc.distribution`):
+
+==================== ======= ===============================================================
+key                  default meaning
+==================== ======= ===============================================================
+runs                 1000    number of sampled scenarios N (each runs every compensator)
+chunk_size           256     runs per compiled chunk (rounded up to a multiple of the devices)
+seed                 (sim.)  root PRNG seed; default ``simulation.seed``
+duration             20.0    horizon, s (sets ``simulation.duration``)
+switch_on            0.0     compensation on from, s (sets ``compensator.switch_on``)
+divergence_angle     1.0     |pole angle| past which a run is diverged, rad
+divergence_position  5.0     |cart position| past which a run is diverged, m
+envelope_runs        256     runs recorded (decimated) for the friction-error envelope plot
+envelope_samples     200     time samples of that envelope
+==================== ======= ===============================================================
+
+``duration``, ``switch_on`` and the two divergence limits are applied to the scenario (they are
+what the Monte Carlo runs); the metrics window follows ``[metrics]`` (default: from switch-on to
+the end).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from jaxftc import Scenario, ScenarioError
+from jaxftc.distribution import Distribution
+
+SETTINGS = (
+    "runs",
+    "chunk_size",
+    "seed",
+    "duration",
+    "switch_on",
+    "divergence_angle",
+    "divergence_position",
+    "envelope_runs",
+    "envelope_samples",
+)
+
+
+@dataclass(frozen=True)
+class MonteCarloConfig:
+    """A validated Monte Carlo: the scenario it perturbs, the distribution and the settings."""
+
+    scenario: Scenario
+    distribution: Distribution
+    runs: int = 1000
+    chunk_size: int = 256
+    seed: int = 0
+    envelope_runs: int = 256
+    envelope_samples: int = 200
+
+    @property
+    def dtype(self) -> str:
+        return self.scenario.simulation.dtype
+
+    def settings(self) -> dict[str, Any]:
+        sim = self.scenario.simulation
+        return {
+            "runs": self.runs,
+            "chunk_size": self.chunk_size,
+            "seed": self.seed,
+            "duration": sim.duration,
+            "switch_on": self.scenario.compensator.switch_on,
+            "divergence_angle": sim.divergence_angle,
+            "divergence_position": sim.divergence_position,
+            "envelope_runs": self.envelope_runs,
+            "envelope_samples": self.envelope_samples,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """Nested plain dict: the identity of a Monte Carlo output directory."""
+        return {
+            "scenario": self.scenario.to_dict(),
+            "montecarlo": {**self.settings(), **self.distribution.to_dict()},
+        }
+
+    def to_toml(self) -> str:
+        """A TOML file that ``--config`` reads back to an equal configuration."""
+        lines = [self.scenario.to_toml(comments=False), "[montecarlo]"]
+        for key, value in self.settings().items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        for name, entry in self.distribution.to_dict().items():
+            inner = ", ".join(f"{k} = {_toml_value(v)}" for k, v in entry.items())
+            lines.append(f"{name} = {{ {inner} }}")
+        return "\n".join(lines) + "\n"
+
+
+def _int(table: Mapping[str, Any], key: str, default: int, low: int) -> int:
+    value = table.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
+    if isinstance(value, float) and not value.is_integer():
+        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
+    if value < low:
+        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
+    return int(value)
+
+
+def _float(table, key, default, *, positive=True, allow_inf=False) -> float:
+    value = table.get(key, default)
+    rule = ("> 0" if positive else ">= 0") + (" (inf allowed)" if allow_inf else "")
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = not math.isnan(value) and (allow_inf or math.isfinite(value))
+        ok = ok and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be a number {rule}")
+    return value
+
+
+def from_tables(
+    scenario: Scenario,
+    table: Mapping[str, Any] | None,
+    *,
+    runs: int | None = None,
+    chunk_size: int | None = None,
+    seed: int | None = None,
+    dtype: str | None = None,
+) -> MonteCarloConfig:
+    """Validated configuration from the scenario and its raw ``[montecarlo]`` table.
+
+    Keyword arguments (the CLI's ``--runs`` etc.) take precedence over the table.
+
+    Raises:
+        ScenarioError: one line naming the field, the value and the rule.
+    """
+    table = dict(table or {})
+    for key, value in (("runs", runs), ("chunk_size", chunk_size), ("seed", seed)):
+        if value is not None:
+            table[key] = value
+    n = _int(table, "runs", 1000, 1)
+    chunk = _int(table, "chunk_size", 256, 1)
+    root_seed = _int(table, "seed", scenario.simulation.seed, 0)
+    env_runs = _int(table, "envelope_runs", 256, 0)
+    env_samples = _int(table, "envelope_samples", 200, 2)
+    overrides = {
+        "simulation.duration": _float(table, "duration", 20.0),
+        "compensator.switch_on": _float(table, "switch_on", 0.0, positive=False),
+        "simulation.divergence_angle": _float(table, "divergence_angle", 1.0, allow_inf=True),
+        "simulation.divergence_position": _float(table, "divergence_position", 5.0, allow_inf=True),
+        "simulation.seed": root_seed,
+    }
+    if dtype is not None:
+        overrides["simulation.dtype"] = dtype
+    scenario = scenario.with_overrides(overrides)
+    distribution = Distribution.from_table(table, ignore=SETTINGS)
+    return MonteCarloConfig(scenario, distribution, n, chunk, root_seed, env_runs, env_samples)
+
+
+def from_toml_file(path: str | Path) -> MonteCarloConfig:
+    """Read a configuration written by :meth:`MonteCarloConfig.to_toml`."""
+    data = tomllib.loads(Path(path).read_text())
+    table = data.pop("montecarlo", {})
+    return from_tables(Scenario.from_dict(data), table)
+
+
+def same(a: MonteCarloConfig, b: MonteCarloConfig) -> bool:
+    """Whether two configurations are the same Monte Carlo (every setting and distribution)."""
+    return a.to_dict() == b.to_dict()
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
+    if isinstance(value, (int, str)):
+        return repr(value) if isinstance(value, int) else '"' + value + '"'
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+__all__ = ["SETTINGS", "MonteCarloConfig", "from_tables", "from_toml_file", "same"]

@@ -1,0 +1,176 @@
+"""The compiled part: one fixed-shape chunk of runs, sharded over every JAX device.
+
+Run ``i`` uses ``key_i = fold_in(root_key, i)``; its scenario is drawn from
+``fold_in(key_i, 0)`` (:func:`jaxftc.distribution.sample`) and its noise and disturbance from
+``fold_in(key_i, 1)``, the same for the four compensators (common random numbers). So a run's
+results depend on ``(configuration, i)`` only: not on the chunk size, the number of devices or
+processes, nor on an interruption.
+
+A chunk is a vector of run indices of fixed length ``chunk_size`` (the last one is padded with
+indices past ``N``, computed and dropped): one compilation serves every chunk. The index vector
+is sharded over a 1-D mesh of all devices (``jax.sharding``); runs are independent, so the
+partitioned program has no communication. Under ``jax.distributed`` the mesh spans every
+process's devices, each process feeds and computes its own shard, and the results are gathered
+with ``multihost_utils.process_allgather``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+import jaxftc
+from jaxftc.distribution import Distribution, sample
+
+COMPENSATORS = ("none", "nlga", "model", "oracle")  # order of jaxftc.compensators.KINDS
+METRICS = (
+    "tracking_rmse",
+    "friction_estimate_rmse",
+    "model_friction_estimate_rmse",
+    "max_abs_angle",
+    "control_effort",
+    "max_abs_angle_run",
+)
+STATUSES = ("ok", "diverged", "nonfinite")
+
+
+class ChunkResult(NamedTuple):
+    """Results of the runs of a chunk, as NumPy arrays (leading axis = run)."""
+
+    index: np.ndarray  # (c,) int64
+    draws: dict  # name -> (c,)
+    metrics: dict  # name -> (c, 4) over COMPENSATORS
+    status: np.ndarray  # (c, 4) int8 over COMPENSATORS, codes of STATUSES
+
+
+def run_keys(root_key, index):
+    """``(sample_key, noise_key)`` of run ``index``."""
+    key = jax.random.fold_in(root_key, index)
+    return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+
+
+def paired_run(dist: Distribution, loop: jaxftc.ClosedLoop, root_key, index):
+    """Draw run ``index``'s scenario and run every compensator on it with the same noise.
+
+    Returns:
+        ``(draws, metrics)``; each metric has shape ``(4,)`` over :data:`COMPENSATORS`.
+    """
+    k_sample, k_noise = run_keys(root_key, index)
+    sampled, draws = sample(dist, loop, k_sample)
+    hots = jnp.eye(4, dtype=loop.params.sample_time.dtype)
+
+    def one(hot):
+        return jaxftc.rollout_metrics(sampled.replace(compensator=hot), k_noise)
+
+    return draws, jax.vmap(one)(hots)
+
+
+def status_codes(metrics) -> jax.Array:
+    """0 ok, 1 diverged, 2 non-finite (which takes precedence)."""
+    return jnp.where(metrics.nonfinite, 2, jnp.where(metrics.diverged, 1, 0)).astype(jnp.int8)
+
+
+class Engine:
+    """A compiled, sharded chunk function for one configuration.
+
+    Args:
+        loop: the built scenario (``jaxftc.build``).
+        dist: the scenario distribution.
+        seed: root seed (``root_key = jax.random.key(seed)``).
+        chunk_size: requested runs per chunk; rounded up to a multiple of the device count.
+        devices: default ``jax.devices()`` (all processes' devices under ``jax.distributed``).
+    """
+
+    def __init__(self, loop, dist: Distribution, seed: int, chunk_size: int, devices=None):
+        self.devices = list(jax.devices() if devices is None else devices)
+        n_dev = len(self.devices)
+        self.chunk_size = -(-chunk_size // n_dev) * n_dev
+        self.mesh = Mesh(np.array(self.devices), ("runs",))
+        self.sharded = NamedSharding(self.mesh, PartitionSpec("runs"))
+        self.replicated = NamedSharding(self.mesh, PartitionSpec())
+        self.loop = loop.with_config(noise_stream="per_step")
+        self.dist = dist
+        self.seed = seed
+        self._compiled = None
+
+        def chunk(root_key, indices):
+            draws, metrics = jax.vmap(paired_run, in_axes=(None, None, None, 0))(
+                dist, self.loop, root_key, indices
+            )
+            out = {name: getattr(metrics, name) for name in METRICS}
+            return draws, out, status_codes(metrics)
+
+        self._fn = jax.jit(
+            chunk, in_shardings=(self.replicated, self.sharded), out_shardings=self.sharded
+        )
+
+    def _inputs(self, start: int):
+        indices = np.arange(start, start + self.chunk_size, dtype=np.uint32)
+        if jax.process_count() == 1:
+            idx = jax.device_put(indices, self.sharded)
+        else:
+            idx = jax.make_array_from_callback(indices.shape, self.sharded, lambda s: indices[s])
+        return jax.random.key(self.seed), idx
+
+    def compile(self) -> None:
+        """Compile the chunk function (once; every chunk has the same shape)."""
+        if self._compiled is None:
+            key, idx = self._inputs(0)
+            self._compiled = self._fn.lower(key, idx).compile()
+
+    def run_chunk(self, start: int, stop: int) -> ChunkResult:
+        """Runs ``start .. stop - 1`` (``stop - start <= chunk_size``), gathered to NumPy."""
+        self.compile()
+        key, idx = self._inputs(start)
+        draws, metrics, status = self._compiled(key, idx)
+        draws, metrics, status = _to_host((draws, metrics, status))
+        keep = stop - start
+        return ChunkResult(
+            np.arange(start, stop, dtype=np.int64),
+            {k: v[:keep] for k, v in draws.items()},
+            {k: v[:keep] for k, v in metrics.items()},
+            status[:keep],
+        )
+
+
+def _to_host(tree):
+    if jax.process_count() == 1:
+        return jax.tree.map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+
+
+def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int):
+    """Friction-estimate error over time for the first ``runs`` runs (decimated recording).
+
+    Returns:
+        ``(time (k,), nlga_error (runs, k), model_error (runs, k), ok (runs, 2))``: the error
+        of the estimate each compensator applies (NLGA filter under the nlga compensator,
+        model-based estimate under the model compensator), in N; ``ok`` flags runs of those two
+        compensators that did not fail.
+    """
+    n = loop.config.n_steps
+    every = max(d for d in range(1, max(n // samples, 1) + 1) if n % d == 0)
+    loop = loop.with_config(noise_stream="per_step")
+    hots = jnp.eye(4, dtype=loop.params.sample_time.dtype)[1:3]  # nlga, model
+
+    def one(index):
+        k_sample, k_noise = run_keys(jax.random.key(seed), index)
+        sampled, _ = sample(dist, loop, k_sample)
+
+        def rec(hot):
+            traj, m = jaxftc.rollout(sampled.replace(compensator=hot), k_noise, every=every)
+            return traj, ~(m.diverged | m.nonfinite)
+
+        return jax.vmap(rec)(hots)
+
+    traj, ok = jax.jit(jax.vmap(one))(jnp.arange(runs, dtype=jnp.uint32))
+    time = np.asarray(traj.time[0, 0])
+    nlga = np.asarray(traj.friction_estimate[:, 0] - traj.friction[:, 0])
+    model = np.asarray(traj.model_friction_estimate[:, 1] - traj.friction[:, 1])
+    return time, nlga, model, np.asarray(ok)

@@ -1,0 +1,259 @@
+"""From per-run results to ``runs.csv``, ``summary.json`` and the plots.
+
+Friction-estimate RMSE "of a compensator" is the RMSE of the estimate that compensator
+applies: the NLGA filter's under ``nlga``, the model-based estimate under ``model``. Under
+``none`` and ``oracle`` nothing estimated is applied; the NLGA filter still runs in those loops
+and its RMSE is reported (``runs.csv`` has both estimates for every compensator).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxftc.distribution import friction_scale
+from jaxftc.provenance import atomic_write_bytes
+
+from . import stats
+from .config import MonteCarloConfig
+from .engine import COMPENSATORS, METRICS, STATUSES, ChunkResult
+
+SUMMARY_METRICS = ("tracking_rmse", "friction_estimate_rmse", "max_abs_angle", "control_effort")
+
+
+def applied_estimate_rmse(result: ChunkResult) -> np.ndarray:
+    """(n, 4) RMSE of the friction estimate each compensator applies (see module docstring)."""
+    out = result.metrics["friction_estimate_rmse"].copy()
+    j = COMPENSATORS.index("model")
+    out[:, j] = result.metrics["model_friction_estimate_rmse"][:, j]
+    return out
+
+
+def _metric(result: ChunkResult, name: str) -> np.ndarray:
+    if name == "friction_estimate_rmse":
+        return applied_estimate_rmse(result)
+    return result.metrics[name]
+
+
+def write_csv(path: Path, result: ChunkResult) -> None:
+    """One row per run: index, sampled values, per compensator every metric and the status."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    draws = list(result.draws)
+    header = ["index"] + draws
+    for c in COMPENSATORS:
+        header += [f"{c}.{m}" for m in METRICS] + [f"{c}.status"]
+    w.writerow(header)
+    for r in range(result.index.size):
+        row: list[Any] = [int(result.index[r])]
+        row += [repr(float(result.draws[d][r])) for d in draws]
+        for j in range(len(COMPENSATORS)):
+            row += [repr(float(result.metrics[m][r, j])) for m in METRICS]
+            row.append(STATUSES[int(result.status[r, j])])
+        w.writerow(row)
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """``runs.csv`` back as columns (floats, statuses as strings)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    cols = {}
+    for j, name in enumerate(header):
+        values = [r[j] for r in body]
+        cols[name] = np.array(values) if name.endswith(".status") else np.array(values, float)
+    return cols
+
+
+def ageing_scale(cfg: MonteCarloConfig, result: ChunkResult) -> np.ndarray | None:
+    """Per-run friction ageing factor (geometric mean of the Fc, Fs, Fv factors), or None."""
+    try:
+        scale = np.asarray(friction_scale(cfg.distribution, result.draws), np.float64)
+    except Exception:  # absolute friction entries: no factor
+        return None
+    scale = np.broadcast_to(scale, result.index.shape)
+    return scale if np.ptp(scale) > 0 else None
+
+
+def ageing(cfg: MonteCarloConfig, result: ChunkResult, bins: int = 6) -> dict[str, Any] | None:
+    """Tracking RMSE against the friction ageing factor, per compensator.
+
+    Per compensator: a least-squares slope (m per unit of scale) with its interval, the median
+    tracking RMSE in equal-width bins of the scale, and the ratio of the last bin's median to
+    the first's (1 = flat).
+    """
+    scale = ageing_scale(cfg, result)
+    if scale is None:
+        return None
+    edges = np.linspace(scale.min(), scale.max(), bins + 1)
+    which = np.clip(np.digitize(scale, edges[1:-1]), 0, bins - 1)
+    out: dict[str, Any] = {
+        "scale": "geometric mean of the plant's Fc, Fs, Fv factors (x friction_scale)",
+        "bin_edges": edges.tolist(),
+        "compensators": {},
+    }
+    for j, c in enumerate(COMPENSATORS):
+        ok = result.status[:, j] == 0
+        y = result.metrics["tracking_rmse"][:, j]
+        med = [
+            float(np.median(y[ok & (which == b)])) if np.any(ok & (which == b)) else math.nan
+            for b in range(bins)
+        ]
+        fit = stats.linear_fit(scale[ok], y[ok])
+        out["compensators"][c] = {
+            "slope_m_per_unit_scale": fit["slope"],
+            "slope_ci": fit["slope_ci"],
+            "median_per_bin": med,
+            "last_over_first_bin": med[-1] / med[0] if med[0] else math.nan,
+        }
+    return out
+
+
+def summary(cfg: MonteCarloConfig, result: ChunkResult) -> dict[str, Any]:
+    """The ``summary.json`` content."""
+    n = result.index.size
+    per: dict[str, Any] = {}
+    for j, c in enumerate(COMPENSATORS):
+        ok = result.status[:, j] == 0
+        failed = int(n - ok.sum())
+        entry: dict[str, Any] = {
+            "runs": n,
+            "ok": int(ok.sum()),
+            "diverged": int(np.sum(result.status[:, j] == 1)),
+            "nonfinite": int(np.sum(result.status[:, j] == 2)),
+            "failure_rate": failed / n,
+            "failure_rate_ci": stats.wilson(failed, n),
+        }
+        for m in SUMMARY_METRICS:
+            entry[m] = stats.describe(_metric(result, m)[ok, j])
+        per[c] = entry
+    pairs: dict[str, Any] = {}
+    a = COMPENSATORS.index("nlga")
+    for other in ("model", "none"):
+        b = COMPENSATORS.index(other)
+        both = (result.status[:, a] == 0) & (result.status[:, b] == 0)
+        pairs[f"nlga-{other}"] = {
+            m: stats.paired(_metric(result, m)[both, a], _metric(result, m)[both, b])
+            for m in SUMMARY_METRICS
+        }
+    return {
+        "runs": n,
+        "compensators": per,
+        "paired_differences": pairs,
+        "ageing": ageing(cfg, result),
+        "notes": {
+            "intervals": "95 %: mean normal, quantiles order statistics, std bootstrap, "
+            "proportions Wilson",
+            "friction_estimate_rmse": "of the estimate each compensator applies; none and "
+            "oracle report the NLGA filter running in their loop",
+            "paired": "a - b over runs where both are ok; win_rate = P(a < b)",
+            "window_s": list(cfg.scenario.window),
+        },
+    }
+
+
+def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None) -> list[str]:
+    """Write the PNG plots; returns their file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    written = []
+    colors = {"none": "0.5", "nlga": "C0", "model": "C3", "oracle": "C2"}
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        atomic_write_bytes(directory / name, buf.getvalue())
+        written.append(name)
+
+    for metric, name, label in [
+        ("tracking_rmse", "ecdf_tracking_rmse.png", "tracking RMSE (m)"),
+        ("friction_estimate_rmse", "ecdf_friction_estimate_rmse.png", "friction-estimate RMSE (N)"),
+    ]:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        values = _metric(result, metric)
+        for j, c in enumerate(COMPENSATORS):
+            x = np.sort(values[result.status[:, j] == 0, j])
+            if x.size:
+                ax.step(
+                    x, np.arange(1, x.size + 1) / x.size, where="post", color=colors[c], label=c
+                )
+        ax.set_xlabel(label)
+        ax.set_ylabel("fraction of runs")
+        ax.set_title(f"ECDF over {result.index.size} runs")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        save(fig, name)
+
+    a, b = COMPENSATORS.index("nlga"), COMPENSATORS.index("model")
+    both = (result.status[:, a] == 0) & (result.status[:, b] == 0)
+    diff = result.metrics["tracking_rmse"][:, a] - result.metrics["tracking_rmse"][:, b]
+    names = [n for n in result.draws if np.ptp(result.draws[n]) > 0]
+    if names:
+        cols = 3
+        rows = -(-len(names) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+        for ax, name in zip(axes.flat, names, strict=False):
+            ax.scatter(result.draws[name][both], diff[both], s=3, alpha=0.4)
+            ax.axhline(0, color="k", lw=0.8)
+            rel = cfg.distribution[name].relative
+            ax.set_xlabel(f"{name} ({'x nominal' if rel else 'value'})")
+            ax.set_ylabel("nlga - model tracking RMSE (m)")
+        for ax in list(axes.flat)[len(names) :]:
+            ax.axis("off")
+        fig.suptitle("Sensitivity: paired difference against each sampled parameter")
+        fig.tight_layout()
+        save(fig, "sensitivity.png")
+
+    scale = ageing_scale(cfg, result)
+    if scale is not None:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        edges = np.linspace(scale.min(), scale.max(), 9)
+        mids = 0.5 * (edges[1:] + edges[:-1])
+        which = np.clip(np.digitize(scale, edges[1:-1]), 0, 7)
+        for j, c in enumerate(COMPENSATORS):
+            ok = result.status[:, j] == 0
+            y = result.metrics["tracking_rmse"][:, j]
+            q = np.array(
+                [
+                    np.quantile(y[ok & (which == k)], [0.25, 0.5, 0.75])
+                    if np.any(ok & (which == k))
+                    else [np.nan] * 3
+                    for k in range(8)
+                ]
+            )
+            ax.plot(mids, q[:, 1], "o-", color=colors[c], label=c)
+            ax.fill_between(mids, q[:, 0], q[:, 2], color=colors[c], alpha=0.15)
+        ax.set_xlabel("friction ageing factor (geometric mean of Fc, Fs, Fv factors)")
+        ax.set_ylabel("tracking RMSE (m): median, 25-75 %")
+        ax.set_title("Friction ageing: the model-based compensator keeps nominal Fc, Fv")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        save(fig, "ageing.png")
+
+    if env is not None:
+        time, nlga, model, ok = env
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for err, good, c in [(nlga, ok[:, 0], "nlga"), (model, ok[:, 1], "model")]:
+            e = err[good]
+            if e.shape[0]:
+                lo, med, hi = np.quantile(e, [0.05, 0.5, 0.95], axis=0)
+                ax.plot(time, med, color=colors[c], label=f"{c}: median")
+                ax.fill_between(time, lo, hi, color=colors[c], alpha=0.2, label=f"{c}: 5-95 %")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("friction estimate - true friction (N)")
+        ax.set_title(f"Friction-estimate error over time ({nlga.shape[0]} runs)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        save(fig, "friction_error_envelope.png")
+    return written

@@ -1,0 +1,117 @@
+"""Run a Monte Carlo into a directory: claim it, compute the missing chunks, write the outputs."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+import jaxftc
+from jaxftc.cli import provenance
+from jaxftc.provenance import write_json
+
+from . import report, store
+from .config import MonteCarloConfig
+from .engine import Engine, envelope
+
+
+def run(
+    cfg: MonteCarloConfig,
+    directory: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    max_chunks: int | None = None,
+) -> dict[str, Any]:
+    """Compute (or complete) a Monte Carlo in ``directory``.
+
+    Args:
+        cfg: the validated configuration.
+        directory: output directory (claimed with :func:`store.claim`).
+        resume: the directory must already hold this configuration.
+        progress: tqdm progress bar on stderr (runs/s and ETA).
+        max_chunks: stop after computing this many new chunks (tests of interruption).
+
+    Returns:
+        The summary (also in ``summary.json``), or ``{"complete": False, ...}`` when stopped
+        early by ``max_chunks``.
+    """
+    directory = Path(directory)
+    main = jax.process_index() == 0
+    if main:
+        store.claim(directory, cfg, resume)
+    t_start = time.perf_counter()
+    loop = jaxftc.build(cfg.scenario)
+    engine = Engine(loop, cfg.distribution, cfg.seed, cfg.chunk_size)
+    c, n = engine.chunk_size, cfg.runs
+    n_chunks = -(-n // c)
+    results, missing = [], []
+    for k in range(n_chunks):
+        got = store.load_chunk(directory, k, k * c, min((k + 1) * c, n))
+        (results.append(got) if got is not None else missing.append(k))
+    t0 = time.perf_counter()
+    engine.compile() if missing else None
+    compile_s = time.perf_counter() - t0
+    done_before = sum(r.index.size for r in results)
+    bar = None
+    if progress and main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, initial=done_before, unit="run", file=sys.stderr, smoothing=0.1)
+        bar.set_postfix_str(f"compile {compile_s:.1f}s, {len(engine.devices)} devices")
+    t1 = time.perf_counter()
+    computed = 0
+    for k in missing:
+        if max_chunks is not None and computed >= max_chunks:
+            break
+        start, stop = k * c, min((k + 1) * c, n)
+        res = engine.run_chunk(start, stop)
+        if main:
+            store.save_chunk(directory, k, res)
+        results.append(res)
+        computed += 1
+        if bar is not None:
+            bar.update(stop - start)
+    compute_s = time.perf_counter() - t1
+    if bar is not None:
+        bar.close()
+    new_runs = sum(r.index.size for r in results) - done_before
+    if len(results) < n_chunks:
+        return {"complete": False, "chunks_done": len(results), "chunks": n_chunks}
+    result = store.concatenate(results)
+    summary = report.summary(cfg, result)
+    env = None
+    if cfg.envelope_runs > 0:
+        env = envelope(
+            loop, cfg.distribution, cfg.seed, min(cfg.envelope_runs, n), cfg.envelope_samples
+        )
+    if main:
+        report.write_csv(directory / "runs.csv", result)
+        write_json(directory / "summary.json", summary)
+        plots = report.plots(directory, cfg, result, env)
+        write_json(
+            directory / "run.json",
+            provenance(
+                cfg.scenario,
+                seed=cfg.seed,
+                montecarlo=cfg.to_dict()["montecarlo"],
+                dtype=cfg.dtype,
+                devices=[str(d) for d in engine.devices],
+                processes=jax.process_count(),
+                chunk_size=c,
+                chunks=n_chunks,
+                resumed_chunks=n_chunks - len(missing),
+                compile_s=compile_s,
+                compute_s=compute_s,
+                wall_s=time.perf_counter() - t_start,
+                runs_computed=new_runs,
+                runs_per_s=new_runs / compute_s if compute_s > 0 else None,
+                closed_loop_steps_per_s=(
+                    new_runs * 4 * cfg.scenario.n_steps / compute_s if compute_s > 0 else None
+                ),
+                plots=plots,
+            ),
+        )
+    return summary

@@ -1,0 +1,106 @@
+"""Statistics of a Monte Carlo with intervals a control engineer can quote (NumPy only).
+
+- Mean: ``mean +- z s / sqrt(n)`` (normal approximation, z = 1.96).
+- Median and percentiles: distribution-free interval from order statistics (the binomial
+  count of samples below the quantile, normal approximation to its ranks).
+- Standard deviation: percentile bootstrap (``B = 400`` resamples, fixed seed).
+- Proportions (failure rate, win rate): Wilson score interval.
+
+Failed runs (diverged or non-finite) are left out of metric statistics and counted in the
+failure rate. Paired differences use the runs where both compensators are ok.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a proportion (``(nan, nan)`` when ``n == 0``)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def quantile_ci(x: np.ndarray, q: float, z: float = Z95) -> tuple[float, float]:
+    """Distribution-free interval of the ``q`` quantile from order statistics."""
+    n = x.size
+    if n == 0:
+        return (math.nan, math.nan)
+    s = np.sort(x)
+    half = z * math.sqrt(n * q * (1 - q))
+    lo = int(max(0, math.floor(n * q - half)))
+    hi = int(min(n - 1, math.ceil(n * q + half)))
+    return (float(s[lo]), float(s[hi]))
+
+
+def describe(x: np.ndarray, rng_seed: int = 0) -> dict[str, Any]:
+    """Mean, std, median, p5, p95 of ``x`` with 95 % intervals, and ``n``."""
+    x = np.asarray(x, np.float64)
+    n = x.size
+    if n == 0:
+        nan = math.nan
+        return {"n": 0, **{k: nan for k in ("mean", "std", "median", "p5", "p95")}}
+    mean = float(x.mean())
+    std = float(x.std(ddof=1)) if n > 1 else 0.0
+    half = Z95 * std / math.sqrt(n)
+    out = {
+        "n": n,
+        "mean": mean,
+        "mean_ci": (mean - half, mean + half),
+        "std": std,
+        "median": float(np.median(x)),
+        "median_ci": quantile_ci(x, 0.5),
+        "p5": float(np.quantile(x, 0.05)),
+        "p5_ci": quantile_ci(x, 0.05),
+        "p95": float(np.quantile(x, 0.95)),
+        "p95_ci": quantile_ci(x, 0.95),
+    }
+    if n > 1:
+        rng = np.random.default_rng(rng_seed)
+        boot = np.empty(400)
+        for b in range(boot.size):
+            boot[b] = x[rng.integers(0, n, n)].std(ddof=1)
+        out["std_ci"] = (float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975)))
+    else:
+        out["std_ci"] = (math.nan, math.nan)
+    return out
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    """``a - b`` per run: its statistics, and the win rate ``P(a < b)`` (lower is better)."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    wins = int(np.sum(d < 0))
+    out = describe(d)
+    out["win_rate"] = wins / d.size if d.size else math.nan
+    out["win_rate_ci"] = wilson(wins, d.size)
+    return out
+
+
+def linear_fit(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    """Least-squares ``y = a + b x``: slope with its 95 % interval, intercept, ``n``."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    n = x.size
+    if n < 3:
+        return {"n": n, "slope": math.nan, "slope_ci": (math.nan, math.nan)}
+    xm, ym = x.mean(), y.mean()
+    sxx = np.sum((x - xm) ** 2)
+    slope = float(np.sum((x - xm) * (y - ym)) / sxx)
+    intercept = float(ym - slope * xm)
+    resid = y - intercept - slope * x
+    se = math.sqrt(float(np.sum(resid**2)) / (n - 2) / sxx)
+    return {
+        "n": n,
+        "slope": slope,
+        "slope_ci": (slope - Z95 * se, slope + Z95 * se),
+        "intercept": intercept,
+    }

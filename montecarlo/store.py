@@ -1,0 +1,98 @@
+"""The output directory: its configuration, and one atomically written file per finished chunk.
+
+Layout of ``DIR``::
+
+    config.toml          the resolved configuration (``--config DIR/config.toml`` re-runs it)
+    chunks/c000012.npz   runs [12 C, 13 C) of chunk size C: indices, draws, metrics, statuses
+    runs.csv, summary.json, run.json, *.png   written when every chunk is there
+
+A directory is *ours* when it is empty or holds a ``config.toml`` equal to the requested
+configuration; anything else is refused (never overwritten).
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from jaxftc import ScenarioError
+from jaxftc.provenance import atomic_write_bytes
+
+from . import config as _config
+from .engine import ChunkResult
+
+
+def claim(directory: Path, cfg: _config.MonteCarloConfig, resume: bool) -> None:
+    """Make ``directory`` the home of ``cfg``, or refuse.
+
+    Raises:
+        ScenarioError: the directory is not empty and holds another configuration, or
+            ``resume`` and it holds no Monte Carlo.
+    """
+    directory = Path(directory)
+    stored = directory / "config.toml"
+    flag = "--resume" if resume else "--out"
+    if stored.exists():
+        try:
+            previous = _config.from_toml_file(stored)
+        except (ScenarioError, ValueError) as e:
+            raise ScenarioError(
+                f"{flag} {str(directory)!r}: unreadable config.toml ({e})"
+            ) from None
+        if not _config.same(previous, cfg):
+            raise ScenarioError(
+                f"{flag} {str(directory)!r}: holds a different configuration "
+                "(see its config.toml); use another directory"
+            )
+        return
+    if resume:
+        raise ScenarioError(f"--resume {str(directory)!r}: no Monte Carlo there (no config.toml)")
+    if directory.exists() and any(directory.iterdir()):
+        raise ScenarioError(
+            f"--out {str(directory)!r}: not empty and not a Monte Carlo output; use another one"
+        )
+    atomic_write_bytes(stored, cfg.to_toml().encode())
+
+
+def chunk_path(directory: Path, k: int) -> Path:
+    return Path(directory) / "chunks" / f"c{k:06d}.npz"
+
+
+def save_chunk(directory: Path, k: int, result: ChunkResult) -> None:
+    """Write chunk ``k`` atomically (readers see all of it or none of it)."""
+    arrays = {"index": result.index, "status": result.status}
+    arrays.update({f"draw.{n}": v for n, v in result.draws.items()})
+    arrays.update({f"metric.{n}": v for n, v in result.metrics.items()})
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(chunk_path(directory, k), buf.getvalue())
+
+
+def load_chunk(directory: Path, k: int, start: int, stop: int) -> ChunkResult | None:
+    """Chunk ``k`` if its file is there and covers exactly ``start .. stop - 1``."""
+    path = chunk_path(directory, k)
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        index = z["index"]
+        if not np.array_equal(index, np.arange(start, stop)):
+            return None
+        return ChunkResult(
+            index,
+            {n[5:]: z[n] for n in z.files if n.startswith("draw.")},
+            {n[7:]: z[n] for n in z.files if n.startswith("metric.")},
+            z["status"],
+        )
+
+
+def concatenate(results: list[ChunkResult]) -> ChunkResult:
+    """All chunks as one result, in run order."""
+    results = sorted(results, key=lambda r: int(r.index[0]))
+    return ChunkResult(
+        np.concatenate([r.index for r in results]),
+        {n: np.concatenate([r.draws[n] for r in results]) for n in results[0].draws},
+        {n: np.concatenate([r.metrics[n] for r in results]) for n in results[0].metrics},
+        np.concatenate([r.status for r in results]),
+    )
