@@ -262,7 +262,9 @@ def _quadratic(target):
 
 def test_minimize_finds_an_interior_optimum():
     # Adam settles to within about the final learning rate (here 0.1 / 10) of the optimum.
-    cfg = TuningConfig(steps=300, learning_rate=0.1, tolerance=1e-10, patience=20)
+    cfg = TuningConfig(
+        steps=300, learning_rate=0.1, tolerance=1e-10, patience=20, gradient_tolerance=0.0
+    )
     res = minimize(_quadratic([1.0, -0.5]), np.zeros(2), -3 * np.ones(2), 3 * np.ones(2), cfg)
     np.testing.assert_allclose(res.log_values, [1.0, -0.5], atol=0.02)
     assert res.loss == pytest.approx(1.0, abs=5e-4)
@@ -275,7 +277,7 @@ def test_minimize_respects_the_box_and_stops_at_a_corner():
     res = minimize(_quadratic([5.0, -5.0]), np.zeros(2), -np.ones(2), np.ones(2), cfg)
     assert all(np.all(np.abs(s.log_values) <= 1.0) for s in res.history)
     np.testing.assert_allclose(res.log_values, [1.0, -1.0])
-    assert res.converged and "projected gradient is zero" in res.reason
+    assert res.converged and "projected gradient below" in res.reason
     pg = projected_gradient(np.array([1.0, 0.0]), np.array([-1.0, 1.0]), -1, 1)
     np.testing.assert_array_equal(pg, [0.0, 1.0])
 
@@ -295,9 +297,17 @@ def test_minimize_undoes_steps_onto_a_non_finite_objective():
 
 
 def test_minimize_stops_on_convergence_before_the_step_limit():
-    cfg = TuningConfig(steps=1000, learning_rate=0.05, tolerance=1e-3, patience=5)
+    cfg = TuningConfig(
+        steps=1000, learning_rate=0.05, tolerance=1e-3, patience=5, gradient_tolerance=0.0
+    )
     res = minimize(_quadratic([0.3]), np.zeros(1), -np.ones(1), np.ones(1), cfg)
-    assert res.converged and res.history[-1].step < 1000
+    assert res.converged and "improved by <" in res.reason and res.history[-1].step < 1000
+    # J / J0 = (1 + (z - 0.3)^2) / 1.09: the gradient test stops where |2 (z - 0.3)| / 1.09 < tol
+    cfg = TuningConfig(steps=1000, learning_rate=0.05, gradient_tolerance=0.05, tolerance=0.0)
+    res = minimize(_quadratic([0.3]), np.zeros(1), -np.ones(1), np.ones(1), cfg)
+    last = res.history[-1]
+    assert "projected gradient below" in res.reason
+    assert last.projected_grad_norm < 0.05 and abs(2 * (last.log_values[0] - 0.3)) / 1.09 < 0.05
 
 
 def test_grid_search_is_brute_force_on_log_spaced_axes():

@@ -41,6 +41,9 @@ class TuningConfig:
             of the objective relative to its starting value, in log space.
         tolerance, patience: converged when the best objective improved by less than
             ``tolerance`` (relative) over the last ``patience`` steps.
+        gradient_tolerance: converged when the projected gradient of ``J / J(start)`` in log
+            space is below this (>= 0): a 1 % change of every parameter then changes ``J`` by
+            less than ``gradient_tolerance`` % of its starting value.
         batch, heldout_batch: runs in the training and held-out batches.
         seed, heldout_seed: run ``i`` of the training batch uses seed ``seed + i``, of the
             held-out batch ``heldout_seed + i`` (default ``seed + 1_000_000``); the two
@@ -63,6 +66,7 @@ class TuningConfig:
     clip_norm: float = 1.0
     tolerance: float = 1e-4
     patience: int = 10
+    gradient_tolerance: float = 1e-2
     batch: int = 64
     heldout_batch: int = 64
     seed: int = 0
@@ -129,6 +133,12 @@ class TuningConfig:
         v["clip_norm"] = _float("clip_norm", table.get("clip_norm", d.clip_norm), 0.0, inf=True)
         v["tolerance"] = _float("tolerance", table.get("tolerance", d.tolerance), 0.0, zero=True)
         v["patience"] = _int("patience", table.get("patience", d.patience), 1)
+        v["gradient_tolerance"] = _float(
+            "gradient_tolerance",
+            table.get("gradient_tolerance", d.gradient_tolerance),
+            0.0,
+            zero=True,
+        )
         v["batch"] = _int("batch", table.get("batch", d.batch), 1)
         v["heldout_batch"] = _int("heldout_batch", table.get("heldout_batch", d.heldout_batch), 1)
         v["seed"] = _int("seed", table.get("seed", d.seed), 0)

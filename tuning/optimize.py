@@ -10,8 +10,9 @@ The optax chain is ``clip_by_global_norm(clip_norm)`` then Adam (or SGD with mom
 a ``constant`` or ``cosine`` (to a tenth) learning-rate schedule.
 
 Stopping: after ``steps`` steps; or when the best objective improved by less than
-``tolerance`` (relative) over the last ``patience`` steps; or when the projected gradient is
-zero to ``1e-9`` (a box corner or an exact optimum); or after 8 rejected steps in a row.
+``tolerance`` (relative) over the last ``patience`` steps; or when the projected gradient of
+``J / J(z0)`` is below ``gradient_tolerance`` (a stationary point, or a box corner); or after
+8 rejected steps in a row.
 The result is the best iterate seen (the objective is deterministic under common random
 numbers, so "best" is well defined).
 """
@@ -89,7 +90,7 @@ def minimize(
         z0: start, ``(n,)``; projected into the box.
         lower, upper: box, ``(n,)``.
         config: ``steps``, ``learning_rate``, ``schedule``, ``optimizer``, ``clip_norm``,
-            ``tolerance``, ``patience``.
+            ``tolerance``, ``patience``, ``gradient_tolerance``.
         callback: called with every :class:`Step` (progress lines).
 
     Returns:
@@ -134,8 +135,10 @@ def minimize(
     bests = [j0]  # best loss after each accepted step
     scale, rejected = 1.0, 0
     converged, reason = False, f"reached steps = {config.steps}"
-    if first.projected_grad_norm <= 1e-9:
-        return Result(z, j0, j0, history, True, "projected gradient is zero at the start")
+    gtol = max(config.gradient_tolerance, 1e-12)
+    stationary = f"projected gradient below gradient_tolerance = {config.gradient_tolerance:g}"
+    if first.projected_grad_norm <= gtol:
+        return Result(z, j0, j0, history, True, stationary + " at the start")
     for k in range(1, config.steps + 1):
         updates, new_state = update(jnp.asarray(g * rel), state, jnp.asarray(z))
         z_new = np.clip(z + scale * np.asarray(updates, float), lower, upper)
@@ -154,8 +157,8 @@ def minimize(
         if s.loss < best.loss:
             best = s
         bests.append(best.loss)
-        if s.projected_grad_norm <= 1e-9:
-            converged, reason = True, "projected gradient is zero"
+        if s.projected_grad_norm <= gtol:
+            converged, reason = True, stationary
             break
         if len(bests) > config.patience:
             old = bests[-1 - config.patience]

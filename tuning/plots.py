@@ -15,6 +15,13 @@ from .optimize import Result
 from .parameters import ParameterSet
 
 
+def _log_edges(centres: np.ndarray) -> np.ndarray:
+    """Cell edges of log-spaced centres: geometric midpoints, extended half a cell at the ends."""
+    z = np.log(centres)
+    mid = 0.5 * (z[1:] + z[:-1])
+    return np.exp(np.concatenate([[z[0] - (mid[0] - z[0])], mid, [z[-1] + (z[-1] - mid[-1])]]))
+
+
 def _axis_label(parameters: ParameterSet, i: int) -> str:
     p = parameters.parameters[i]
     return p.name if p.label == p.name else f"{p.label} ({p.name})"
@@ -71,7 +78,9 @@ def landscape(
     ax = fig.subplots()
     if len(grid.axes) == 2:
         x, y = grid.axes
-        mesh = ax.pcolormesh(x, y, np.log10(grid.loss).T, shading="nearest", cmap="viridis")
+        mesh = ax.pcolormesh(
+            _log_edges(x), _log_edges(y), np.log10(grid.loss).T, shading="flat", cmap="viridis"
+        )
         fig.colorbar(mesh, ax=ax, label="log10 J (training batch, smooth friction)")
         ax.plot(path_v[:, 0], path_v[:, 1], "w.-", lw=1, ms=3, label="optimisation path")
         ax.plot(*baseline[:2], "o", mfc="none", mec="r", ms=10, mew=2, label="initial")
