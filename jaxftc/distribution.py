@@ -364,7 +364,7 @@ def draw(dist: Distribution, key: Array, dtype=jnp.float32) -> dict[str, Array]:
     Args:
         dist: the distribution.
         key: PRNG key; parameter ``j`` of :data:`PARAMETERS` uses ``fold_in(key, j)``.
-        dtype: floating dtype of the draws.
+        dtype: floating dtype of the draws (drawn in float32, then cast).
 
     Returns:
         ``{name: scalar}`` in :data:`PARAMETERS` order.
@@ -372,7 +372,9 @@ def draw(dist: Distribution, key: Array, dtype=jnp.float32) -> dict[str, Array]:
     out = {}
     for j, (name, d) in enumerate(dist.parameters):
         if d.family != "scenario":
-            out[name] = d.draw(jax.random.fold_in(key, j), dtype)
+            # Drawn in float32 whatever the dtype (as the rollout's noise), so float32 and
+            # float64 runs of one key are the same scenario.
+            out[name] = d.draw(jax.random.fold_in(key, j), jnp.float32).astype(dtype)
     return out
 
 

@@ -1,0 +1,245 @@
+"""Monte Carlo: reproducibility (chunks, resume, devices), failures as data, outputs, refusals,
+bad input, float32 against float64, and the statistics against closed forms."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import jaxftc
+from jaxftc import plant
+from jaxftc.distribution import sample
+from montecarlo import cli, config, report, runner, stats
+from montecarlo.engine import Engine, run_keys
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ["--set", "montecarlo.duration=0.5", "--set", "montecarlo.envelope_runs=3"]
+
+
+def _cfg(runs=6, chunk=4, dtype="float64", **table):
+    table = {"duration": 0.5, "envelope_runs": 3, **table}
+    return config.from_tables(jaxftc.Scenario(), table, runs=runs, chunk_size=chunk, dtype=dtype)
+
+
+@pytest.fixture(scope="module")
+def reference_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "ref"
+    assert (
+        cli.main(["--runs", "6", "--chunk-size", "2", "--no-progress", "--out", str(out)] + SHORT)
+        == 0
+    )
+    return out
+
+
+def test_outputs(reference_dir):
+    cols = report.read_csv(reference_dir / "runs.csv")
+    np.testing.assert_array_equal(cols["index"], np.arange(6))
+    assert set(cols["nlga.status"]) == {"ok"}
+    # draws within the default supports
+    assert np.all((cols["cart_mass"] >= 0.9) & (cols["cart_mass"] <= 1.1))
+    assert np.all(np.abs(cols["initial_angle"]) <= 0.05)
+    summary = json.loads((reference_dir / "summary.json").read_text())
+    nlga = summary["compensators"]["nlga"]["tracking_rmse"]
+    assert nlga["n"] == 6
+    np.testing.assert_allclose(nlga["mean"], cols["nlga.tracking_rmse"].mean(), rtol=1e-12)
+    np.testing.assert_allclose(nlga["median"], np.median(cols["nlga.tracking_rmse"]), rtol=1e-12)
+    model = summary["compensators"]["model"]["friction_estimate_rmse"]
+    np.testing.assert_allclose(
+        model["mean"], cols["model.model_friction_estimate_rmse"].mean(), rtol=1e-12
+    )
+    d = summary["paired_differences"]["nlga-model"]["tracking_rmse"]
+    diff = cols["nlga.tracking_rmse"] - cols["model.tracking_rmse"]
+    np.testing.assert_allclose(d["mean"], diff.mean(), rtol=1e-12)
+    assert d["win_rate"] == np.mean(diff < 0)
+    run = json.loads((reference_dir / "run.json").read_text())
+    assert run["dtype"] == "float64" and run["runs_computed"] == 6 and run["compile_s"] > 0
+    for png in ("ecdf_tracking_rmse.png", "ecdf_friction_estimate_rmse.png", "sensitivity.png"):
+        assert (reference_dir / png).stat().st_size > 1000
+    assert (reference_dir / "friction_error_envelope.png").exists()
+    assert (reference_dir / "ageing.png").exists() and summary["ageing"] is not None
+    # the stored configuration reads back to the same one
+    assert config.same(config.from_toml_file(reference_dir / "config.toml"), _cfg(chunk=2))
+
+
+def test_common_random_numbers_and_per_run_keys(reference_dir):
+    """A run's draws and noise depend on its index only; all compensators share the noise."""
+    cols = report.read_csv(reference_dir / "runs.csv")
+    cfg = _cfg(chunk=2)
+    loop = jaxftc.build(cfg.scenario)
+    one = Engine(loop, cfg.distribution, cfg.seed, 1)
+    res = one.run_chunk(4, 5)  # run 4 on its own, in a chunk of one
+    np.testing.assert_allclose(res.metrics["tracking_rmse"][0, 1], cols["nlga.tracking_rmse"][4])
+    np.testing.assert_allclose(res.draws["coulomb"][0], cols["coulomb"][4])
+    # every compensator of a run sees the same noise key: rerun each one alone, independently
+    k_sample, k_noise = run_keys(jax.random.key(cfg.seed), 4)
+    sampled, draws = sample(cfg.distribution, loop.with_config(noise_stream="per_step"), k_sample)
+    np.testing.assert_allclose(draws["cart_mass"], cols["cart_mass"][4], rtol=1e-15)
+    for c in ("none", "nlga", "model", "oracle"):
+        m = jax.jit(jaxftc.rollout_metrics)(sampled.with_compensator(c), k_noise)
+        np.testing.assert_allclose(m.tracking_rmse, cols[f"{c}.tracking_rmse"][4], rtol=1e-12)
+
+
+def test_chunk_size_and_interruption_do_not_change_results(reference_dir, tmp_path):
+    out = tmp_path / "resumed"
+    cfg = _cfg(chunk=4)
+    part = runner.run(cfg, out, progress=False, max_chunks=1)
+    assert part["complete"] is False and len(list((out / "chunks").iterdir())) == 1
+    assert cli.main(["--resume", str(out), "--no-progress"]) == 0
+    a = report.read_csv(reference_dir / "runs.csv")
+    b = report.read_csv(out / "runs.csv")
+    for name, col in a.items():
+        if name.endswith(".status"):
+            np.testing.assert_array_equal(col, b[name])
+        else:  # stated tolerance: 1e-12 relative (float64)
+            np.testing.assert_allclose(b[name], col, rtol=1e-12, atol=0, err_msg=name)
+    run = json.loads((out / "run.json").read_text())
+    assert run["resumed_chunks"] == 1 and run["runs_computed"] == 2
+
+
+@pytest.mark.slow
+def test_four_devices_give_the_same_runs(reference_dir, tmp_path):
+    out = tmp_path / "four"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    cmd = [sys.executable, "-m", "montecarlo", "--runs", "6", "--chunk-size", "2"]
+    cmd += ["--dtype", "float64", "--no-progress", "--out", str(out)] + SHORT
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert len(run["devices"]) == 4 and run["chunk_size"] == 4  # rounded up to the devices
+    a = report.read_csv(reference_dir / "runs.csv")
+    b = report.read_csv(out / "runs.csv")
+    for name, col in a.items():
+        if not name.endswith(".status"):
+            np.testing.assert_allclose(b[name], col, rtol=1e-12, atol=0, err_msg=name)
+
+
+def test_failures_are_frozen_flagged_and_left_out(tmp_path):
+    cfg = _cfg(runs=8, chunk=8, divergence_angle=0.03)
+    loop = jaxftc.build(cfg.scenario)
+    res = Engine(loop, cfg.distribution, cfg.seed, 8).run_chunk(0, 8)
+    diverged = res.status == 1
+    assert diverged.any() and (~diverged).any()
+    # frozen at failure: the state never went far past the limit
+    assert np.all(res.metrics["max_abs_angle_run"][diverged] < 0.03 + 0.01)
+    summary = report.summary(cfg, res)
+    for j, c in enumerate(("none", "nlga", "model", "oracle")):
+        entry = summary["compensators"][c]
+        ok = res.status[:, j] == 0
+        assert entry["diverged"] == int(diverged[:, j].sum())
+        assert entry["failure_rate"] == pytest.approx(1 - ok.mean())
+        if ok.any():
+            assert entry["tracking_rmse"]["mean"] == pytest.approx(
+                res.metrics["tracking_rmse"][ok, j].mean()
+            )
+
+
+def test_float32_within_one_percent_of_float64():
+    means = {}
+    for dtype in ("float32", "float64"):
+        cfg = _cfg(runs=8, chunk=8, dtype=dtype, duration=2.0)
+        loop = jaxftc.build(cfg.scenario)
+        res = Engine(loop, cfg.distribution, cfg.seed, 8).run_chunk(0, 8)
+        assert np.all(res.status == 0)
+        means[dtype] = {m: res.metrics[m].astype(np.float64).mean(0) for m in res.metrics}
+    for m in means["float64"]:
+        np.testing.assert_allclose(means["float32"][m], means["float64"][m], rtol=0.01, err_msg=m)
+
+
+def test_refuses_a_directory_holding_something_else(reference_dir, tmp_path, capsys):
+    argv = ["--runs", "6", "--chunk-size", "2", "--no-progress"] + SHORT
+    assert cli.main(argv + ["--seed", "1", "--out", str(reference_dir)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a different configuration" in err[0]
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    assert cli.main(argv + ["--out", str(other)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (other / "notes.txt").read_text() == "mine"
+    assert cli.main(["--resume", str(tmp_path / "nothing")]) == 2
+
+
+BAD = [
+    (["--set", 'montecarlo.cart_mass={family="uniform", low=1.2, high=0.8}'], "cart_mass.low"),
+    (["--set", 'montecarlo.initial_angle={family="normal", mean=0, std=-1}'], "initial_angle.std"),
+    (["--set", 'montecarlo.coulomb={family="weibull"}'], "coulomb.family"),
+    (["--set", "montecarlo.cart_weight=1.0"], "montecarlo.cart_weight"),
+    (["--runs", "0"], "--runs"),
+    (["--set", "montecarlo.runs=-3"], "montecarlo.runs"),
+    (["--chunk-size", "0"], "--chunk-size"),
+    (["--set", "montecarlo.chunk_size=0"], "montecarlo.chunk_size"),
+]
+
+
+@pytest.mark.parametrize("argv, field", BAD)
+def test_bad_input_is_one_line_and_exit_2(argv, field, tmp_path, capsys, monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("the engine was reached with invalid input")
+
+    monkeypatch.setattr(runner, "Engine", boom)
+    assert cli.main(argv + ["--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxftc: error: ") and field in err[0], err
+    assert not (tmp_path / "x").exists()
+
+
+def test_python_dash_m_and_jaxftc_entry_point_exit_2(tmp_path):
+    for cmd in (
+        [sys.executable, "-m", "montecarlo", "--runs", "-1"],
+        [sys.executable, "-m", "jaxftc", "montecarlo", "--chunk-size", "0"],
+    ):
+        proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_wilson_and_quantile_intervals_against_closed_forms():
+    z = stats.Z95
+    lo, hi = stats.wilson(0, 10)
+    assert lo == 0 and hi == pytest.approx(z * z / (10 + z * z))
+    lo, hi = stats.wilson(5, 10)  # symmetric about 1/2
+    assert lo + hi == pytest.approx(1.0)
+    # coverage of the order-statistic median interval on normal samples
+    rng = np.random.default_rng(0)
+    cover = [stats.quantile_ci(rng.normal(size=200), 0.5) for _ in range(400)]
+    rate = np.mean([a <= 0 <= b for a, b in cover])
+    assert 0.92 <= rate <= 0.99
+    fit = stats.linear_fit(np.arange(10.0), 2 + 3 * np.arange(10.0))
+    assert fit["slope"] == pytest.approx(3) and fit["intercept"] == pytest.approx(2)
+
+
+def test_sin_cos_matches_numpy():
+    for dtype, span, tol in ((np.float32, 1e4, 1.0), (np.float64, 1e6, 6.0)):
+        x = np.linspace(-span, span, 200_001).astype(dtype)
+        s, c = jax.jit(plant.sin_cos)(x)
+        eps = np.finfo(dtype).eps
+        ref = x.astype(np.float64)
+        assert np.max(np.abs(np.asarray(s, np.float64) - np.sin(ref))) <= tol * eps
+        assert np.max(np.abs(np.asarray(c, np.float64) - np.cos(ref))) <= tol * eps
+    ds, dc = (
+        jax.grad(lambda v: plant.sin_cos(v)[0])(0.7),
+        jax.grad(lambda v: plant.sin_cos(v)[1])(0.7),
+    )
+    assert float(ds) == pytest.approx(math.cos(0.7), rel=1e-15)
+    assert float(dc) == pytest.approx(-math.sin(0.7), rel=1e-15)
+
+
+def test_per_step_noise_stream_statistics():
+    loop = jaxftc.build(
+        jaxftc.Scenario().with_overrides({"simulation.duration": 4.0, "compensator.switch_on": 1.0})
+    )
+    loop = loop.with_config(noise_stream="per_step")
+    traj, _ = jax.jit(jaxftc.rollout)(loop, jax.random.key(5))
+    noise = np.asarray(traj.measured_state - traj.state)
+    np.testing.assert_allclose(noise.std(axis=0), [1e-4, 1e-2, 1e-3, 1e-2], rtol=0.05)
+    assert np.asarray(traj.disturbance).std() == pytest.approx(5e-3, rel=0.05)
+    lag1 = np.corrcoef(noise[1:, 1], noise[:-1, 1])[0, 1]
+    assert abs(lag1) < 0.05  # white
+    with pytest.raises(ValueError, match="noise_stream"):
+        loop.with_config(noise_stream="pink")
