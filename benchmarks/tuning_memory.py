@@ -1,7 +1,8 @@
 """Peak memory of one gradient of the tuning objective, with and without rematerialisation.
 
 Each case runs in a fresh subprocess (so peaks do not mix): it builds the default scenario with
-the horizon asked, draws ``batch`` runs from the default distribution, compiles
+the horizon asked (compensation on from 0 s, as ``jaxftc tune`` runs it by default), draws
+``batch`` runs from the default distribution, compiles
 ``tuning.value_and_grad`` (beta, lambda; friction-estimate MSE; smooth friction 1e-3 m/s), and
 reports
 
@@ -44,7 +45,7 @@ def child(batch: int, duration: float, remat: bool, max_run_gib: float) -> dict:
     s = jaxftc.Scenario().with_overrides(
         {
             "simulation.duration": duration,
-            "compensator.switch_on": duration / 2,
+            "compensator.switch_on": 0.0,
             "friction.smoothing": 1e-3,
         }
     )
@@ -52,7 +53,7 @@ def child(batch: int, duration: float, remat: bool, max_run_gib: float) -> dict:
     ps = tuning.resolve(s, ["filter.beta", "filter.lam"], distribution=dist)
     objective = tuning.Objective(ps, (1.0, 0.0, 0.0), dist, remat=remat)
     loop = jaxftc.build(s)
-    keys = tuning.run_keys(range(batch))
+    keys = tuning.run_keys(0, batch)
     z = jnp.log(jnp.asarray(ps.initial))
     compiled = tuning.value_and_grad.lower(z, objective, loop, keys).compile()
     ma = compiled.memory_analysis()

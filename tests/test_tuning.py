@@ -123,8 +123,7 @@ def test_settings_defaults_and_round_trip():
     cfg = TuningConfig.from_table({})
     assert cfg == TuningConfig()
     assert cfg.weights == (1.0, 0.0, 0.0)
-    assert cfg.training_seeds == list(range(64))
-    assert cfg.heldout_seeds[0] == 1_000_000
+    assert (cfg.seed, cfg.heldout_root, cfg.batch, cfg.heldout_batch) == (0, 1, 64, 64)
     table = {
         "params": "filter.beta, filter.lam",
         "objective": "friction_estimate=1,tracking=10",
@@ -155,7 +154,7 @@ def test_settings_defaults_and_round_trip():
         ({"objective": "speed"}, r"unknown term 'speed'"),
         ({"objective": {"tracking": -1}}, r"tuning.objective.tracking = -1"),
         ({"objective": {"tracking": 0}}, r"at least one weight must be > 0"),
-        ({"heldout_seed": 10}, r"overlap the training seeds"),
+        ({"seed": 3, "heldout_seed": 3}, r"tuning.heldout_seed = 3: must differ from tuning.seed"),
         ({"bounds": [1, 2]}, r"tuning.bounds = \[1, 2\]"),
         ({"remat": "yes"}, r"tuning.remat = 'yes': must be true or false"),
         ({"stepz": 3}, r"unknown key 'tuning.stepz'"),
@@ -182,13 +181,13 @@ def test_objective_matches_trajectories_reduced_in_numpy(short):
     ps = resolve(s, ["filter.beta", "filter.lam"], distribution=dist)
     weights = (1.0, 2.0, 3.0)
     o = obj.Objective(ps, weights, dist, remat=False)
-    seeds = [3, 4]
     values = jnp.asarray([15.0, 11.0])
-    j, _ = obj.evaluate(o, values, loop, obj.run_keys(seeds))
+    j, _ = obj.evaluate(o, values, loop, obj.run_keys(7, 2))
     per_run = []
     start, stop = s.window
-    for seed in seeds:
-        noise_key, draw_key = jax.random.split(jax.random.key(seed))
+    for i in range(2):  # the keys of jaxftc montecarlo's run i of root seed 7
+        key = jax.random.fold_in(jax.random.key(7), i)
+        draw_key, noise_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
         run, _ = sample(dist, ps.apply(loop, values), draw_key)
         traj, _ = jaxftc.rollout(run, noise_key)
         t = np.asarray(traj.time)
@@ -207,12 +206,12 @@ def test_common_random_numbers(short):
     ps = resolve(s, ["filter.beta", "filter.lam"], distribution=dist)
     o = obj.Objective(ps, (1.0, 0.0, 0.0), dist)
     values = jnp.asarray(ps.initial)
-    keys = obj.run_keys([0, 1, 2])
+    keys = obj.run_keys(0, 3)
     j1, m1 = obj.evaluate(o, values, loop, keys)
     j2, _ = obj.evaluate(o, values, loop, keys)
     assert float(j1) == float(j2)  # same seeds, same draws: a deterministic function
     assert len(set(np.asarray(m1.friction_estimate_rmse).tolist())) == 3  # runs differ
-    j3, _ = obj.evaluate(o, values, loop, obj.run_keys([5, 6, 7]))
+    j3, _ = obj.evaluate(o, values, loop, obj.run_keys(5, 3))
     assert float(j3) != float(j1)
 
 
@@ -226,7 +225,7 @@ def test_gradient_of_the_full_objective_equals_central_differences():
     dist = Distribution()
     ps = resolve(s, ["filter.beta", "filter.lam", "friction.viscous"], distribution=dist)
     o = obj.Objective(ps, (1.0, 0.5, 0.01), dist, remat=True)
-    keys = obj.run_keys([0, 1])
+    keys = obj.run_keys(0, 2)
     z = jnp.log(jnp.asarray([20.0, 14.0, 0.7]))
     j, g = obj.value_and_grad(z, o, loop, keys)
     f = jax.jit(lambda z: obj.loss(z, o, loop, keys))
@@ -243,7 +242,7 @@ def test_a_failed_run_makes_the_objective_nan(short):
     ps = resolve(s, ["filter.beta"])
     o = obj.Objective(ps, (1.0, 0.0, 0.0), None)
     loop = loop.replace(initial_state=jnp.asarray([0.1, 0.0, 0.0, 0.0]))
-    j, m = obj.evaluate(o, jnp.asarray(ps.initial), loop, obj.run_keys([0]))
+    j, m = obj.evaluate(o, jnp.asarray(ps.initial), loop, obj.run_keys(0, 1))
     assert bool(m.diverged[0]) and np.isnan(float(j))
 
 

@@ -12,11 +12,16 @@ import pytest
 from jaxftc.scenario import load
 from tuning.cli import main
 
+# The runs take the Monte Carlo horizon (montecarlo.*); tuned.toml keeps the scenario as given.
 TINY = [
     "--set",
-    "simulation.duration=1.0",
+    "simulation.duration=2.0",
     "--set",
-    "compensator.switch_on=0.5",
+    "compensator.switch_on=1.0",
+    "--set",
+    "montecarlo.duration=1.0",
+    "--set",
+    "montecarlo.switch_on=0.5",
     "--batch",
     "2",
     "--heldout-batch",
@@ -45,6 +50,7 @@ TINY = [
         (["--batch", "0"], "tuning.batch = 0"),
         (["--objective", "speed"], "unknown term 'speed'"),
         (["--set", "montecarlo.cart_mass=-1"], "montecarlo.cart_mass"),
+        (["--set", "montecarlo.duration=0"], "montecarlo.duration = 0"),
         (["--set", "filter.bandwidth=-1"], "filter.bandwidth = -1"),
         (["--steps", "many"], "argument --steps: invalid int value"),
     ],
@@ -84,19 +90,18 @@ def test_end_to_end_tiny_run(tmp_path, capsys):
     ev = report["evaluation"]
     for where in ("training_smooth", "training_exact", "heldout_exact"):
         assert ev[where]["initial"]["objective"] > 0 and ev[where]["tuned"]["objective"] > 0
-    assert report["seeds"] == {
-        "training": [0, 1],
-        "heldout": [1_000_000, 1_000_001],
-        "derivation": report["seeds"]["derivation"],
-    }
+    assert report["seeds"]["training"] == {"root_seed": 0, "runs": [0, 1]}
+    assert report["seeds"]["heldout"] == {"root_seed": 1, "runs": [0, 1]}
+    assert report["horizon"]["duration_s"] == 1.0 and report["objective"]["window_s"] == [0.5, 1.0]
     assert len(report["grid"]["objective"]) == 2
     assert report["optimisation"]["history"][0]["values"] == report["initial"]
     assert report["versions"]["jax"] and report["scenario"]["simulation"]["duration"] == 1.0
+    assert report["scenario"]["simulation"]["divergence_angle"] == 1.0  # Monte Carlo's limit
     # the tuned scenario: what `jaxftc simulate --config` and `montecarlo --config` read
     scenario, _ = load(out / "tuned.toml")
     assert scenario.filter.forgetting_factor == report["tuned"]["filter.forgetting_factor"]
     assert scenario.filter.bandwidth == report["tuned"]["filter.bandwidth"]
-    assert scenario.friction.smoothing == 0.0 and scenario.simulation.duration == 1.0
+    assert scenario.friction.smoothing == 0.0 and scenario.simulation.duration == 2.0
     assert (
         scenario.with_overrides(
             {
@@ -104,7 +109,7 @@ def test_end_to_end_tiny_run(tmp_path, capsys):
                 "filter.bandwidth": 8.8,
             }
         )
-        == load(None, ["simulation.duration=1.0", "compensator.switch_on=0.5"])[0]
+        == load(None, ["simulation.duration=2.0", "compensator.switch_on=1.0"])[0]
     )
 
 

@@ -1,8 +1,12 @@
 """``jaxftc tune`` (entry point ``tuning.cli:add_parser``) and ``python -m tuning``.
 
 Settings come from the scenario TOML's ``[tuning]`` table, ``--set tuning.key=value`` and the
-options below (in increasing precedence); the scenario distribution from its ``[montecarlo]``
-table. Bad input is one line on stderr and exit code 2, before anything is compiled.
+options below (in increasing precedence). The runs are those of ``jaxftc montecarlo`` for the
+same ``[montecarlo]`` table (its distribution *and* its horizon settings: by default 20 s with
+the compensation on from 0 s and divergence limits of 1 rad and 5 m; see
+:func:`montecarlo.from_tables`), so the tuned gains are tuned for what the Monte Carlo measures;
+with ``--no-distribution`` they are the scenario as given, differing only by noise. Bad input is
+one line on stderr and exit code 2, before anything is compiled.
 """
 
 from __future__ import annotations
@@ -33,8 +37,8 @@ def add_tune_options(parser: argparse.ArgumentParser) -> None:
     a("--steps", type=int, metavar="N", help="maximum optimiser steps (default 100)")
     a("--batch", type=int, metavar="B", help="training runs (default 64)")
     a("--heldout-batch", type=int, metavar="H", help="held-out runs (default 64)")
-    a("--seed", type=int, metavar="S", help="training seeds S, S+1, ... (default 0)")
-    a("--heldout-seed", type=int, metavar="S", help="held-out seeds (default seed + 1000000)")
+    a("--seed", type=int, metavar="S", help="root seed of the training runs (default 0)")
+    a("--heldout-seed", type=int, metavar="S", help="root seed of the held-out runs (seed + 1)")
     a("--learning-rate", type=float, metavar="LR", help="peak step in log space (default 0.1)")
     a(
         "--bound",
@@ -118,21 +122,25 @@ def cmd_tune(args) -> int:
     config = TuningConfig.from_table(table)
     enable_dtype(scenario.simulation.dtype)
 
-    from jaxftc.distribution import Distribution
-
     from .run import tune
 
-    dist = Distribution.from_table(extras.get("montecarlo")) if config.distribution else None
+    run_scenario, dist = scenario, None
+    if config.distribution:
+        from montecarlo import from_tables
+
+        mc = from_tables(scenario, extras.get("montecarlo"))
+        run_scenario, dist = mc.scenario, mc.distribution
     out = Path(args.out)
-    record = provenance(scenario, seed=config.seed)
+    record = provenance(run_scenario, seed=config.seed)
     try:
         report = tune(
-            scenario,
+            run_scenario,
             config,
             dist,
             out,
             log=None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True)),
             record=record,
+            output_scenario=scenario,
         )
     except FloatingPointError as e:  # a failed run at the start: not an input error
         print(f"jaxftc: tune failed: {e}", file=sys.stderr)

@@ -45,9 +45,9 @@ class TuningConfig:
             space is below this (>= 0): a 1 % change of every parameter then changes ``J`` by
             less than ``gradient_tolerance`` % of its starting value.
         batch, heldout_batch: runs in the training and held-out batches.
-        seed, heldout_seed: run ``i`` of the training batch uses seed ``seed + i``, of the
-            held-out batch ``heldout_seed + i`` (default ``seed + 1_000_000``); the two
-            ranges must not overlap.
+        seed, heldout_seed: root seeds of the training and held-out batches (held-out
+            default ``seed + 1``; they must differ). Run ``i`` of a batch is run ``i`` of
+            ``jaxftc montecarlo --seed <root>`` (same keys, see :mod:`tuning.objective`).
         smoothing: friction surrogate ``sign(v) -> tanh(v / smoothing)`` for training, m/s.
         remat: rematerialise each rollout step in the backward pass (bounded memory).
         grid: points per axis of the check grid (0 = no grid, else >= 2).
@@ -77,16 +77,9 @@ class TuningConfig:
     distribution: bool = True
 
     @property
-    def heldout_start(self) -> int:
-        return self.seed + 1_000_000 if self.heldout_seed is None else self.heldout_seed
-
-    @property
-    def training_seeds(self) -> list[int]:
-        return list(range(self.seed, self.seed + self.batch))
-
-    @property
-    def heldout_seeds(self) -> list[int]:
-        return list(range(self.heldout_start, self.heldout_start + self.heldout_batch))
+    def heldout_root(self) -> int:
+        """Root seed of the held-out batch."""
+        return self.seed + 1 if self.heldout_seed is None else self.heldout_seed
 
     @property
     def weights(self) -> tuple[float, ...]:
@@ -151,11 +144,10 @@ class TuningConfig:
             raise ScenarioError("tuning.grid = 1: must be 0 (no grid) or >= 2 points per axis")
         v["distribution"] = _bool("distribution", table.get("distribution", d.distribution))
         cfg = cls(**v)
-        train, held = cfg.training_seeds, cfg.heldout_seeds
-        if train[0] <= held[-1] and held[0] <= train[-1]:
+        if cfg.heldout_root == cfg.seed:
             raise ScenarioError(
-                f"tuning.heldout_seed = {cfg.heldout_start!r}: held-out seeds "
-                f"[{held[0]}, {held[-1]}] overlap the training seeds [{train[0]}, {train[-1]}]"
+                f"tuning.heldout_seed = {cfg.heldout_root!r}: must differ from tuning.seed "
+                f"= {cfg.seed!r} (the held-out runs would be the training runs)"
             )
         return cfg
 

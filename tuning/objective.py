@@ -1,6 +1,6 @@
 """The tuning objective: the expected loss over a fixed batch of closed-loop runs.
 
-For parameters ``theta`` (SI units) and a batch of runs ``i = 1..B``, each with its own seed,
+For parameters ``theta`` (SI units) and a batch of runs ``i = 0..B-1`` from a root seed,
 
     J(theta) = sum_t w_t * (1/B) sum_i MS_t,i(theta)
 
@@ -10,12 +10,12 @@ default the compensated half) of term ``t``: the friction-estimate error of the 
 of per-run mean squares is a Monte Carlo estimate of the expected loss over the scenario
 distribution and the noise.
 
-Run ``i``'s seed ``s_i`` gives ``jax.random.split(jax.random.key(s_i))`` = ``(noise key,
-draw key)``: the draw key samples the run's scenario from the distribution
-(:func:`jaxftc.distribution.sample`, applied around the loop with ``theta`` set), the noise key
-the measurement noise and disturbance. The keys are fixed for the whole optimisation (common
-random numbers): ``J`` is a deterministic, smooth function of ``theta`` when the friction is
-smooth, and its gradient is exact, not a stochastic estimate.
+Run ``i`` uses the keys of ``jaxftc montecarlo`` (so training run ``i`` *is* Monte Carlo run
+``i`` of that root seed): ``key_i = fold_in(key(root), i)``, its scenario drawn from
+``fold_in(key_i, 0)`` (:func:`jaxftc.distribution.sample`, around the loop with ``theta`` set),
+its noise and disturbance from ``fold_in(key_i, 1)``. The keys are fixed for the whole
+optimisation (common random numbers): ``J`` is a deterministic, smooth function of ``theta``
+when the friction is smooth, and its gradient is exact, not a stochastic estimate.
 
 A run that failed (non-finite state, or past the scenario's divergence limits) makes ``J`` NaN:
 the optimiser rejects such a step rather than fit a truncated run.
@@ -57,9 +57,10 @@ class Objective:
     remat: bool = True
 
 
-def run_keys(seeds) -> Array:
-    """Typed PRNG keys, one per run seed, ``(B,)``."""
-    return jax.vmap(jax.random.key)(jnp.asarray(np.asarray(seeds, np.uint32)))
+def run_keys(root_seed: int, runs: int, start: int = 0) -> Array:
+    """Keys ``key_i = fold_in(key(root_seed), i)`` of runs ``i = start .. start + runs - 1``."""
+    root = jax.random.key(root_seed)
+    return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(start, start + runs))
 
 
 def run_metrics(objective: Objective, values: Array, loop: ClosedLoop, key: Array) -> Metrics:
@@ -72,7 +73,7 @@ def run_metrics(objective: Objective, values: Array, loop: ClosedLoop, key: Arra
         key: the run's key (from :func:`run_keys`).
     """
     loop = objective.parameters.apply(loop, values)
-    noise_key, draw_key = jax.random.split(key)
+    draw_key, noise_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     if objective.distribution is not None:
         loop, _ = sample(objective.distribution, loop, draw_key)
     return rollout_metrics(loop, noise_key, remat=objective.remat)

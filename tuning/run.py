@@ -4,7 +4,7 @@
    friction surrogate ``sign(v) -> tanh(v / eps)`` (:mod:`tuning.optimize`).
 2. Evaluate the initial (the scenario's: the paper's ``beta = 12``, ``lambda = 8.8`` by default)
    and the tuned values with the *exact* friction (``smoothing = 0``) on the training batch and
-   on a held-out batch of different seeds (and so of different scenario draws).
+   on a held-out batch from another root seed (other scenario draws and noise).
 3. Grid search the same (training, smooth) objective over the first two parameters' bounds:
    the tuned objective should be within 2 % of the grid's best point (or below it).
 4. Write ``tuned.json``, ``loss_curve.png``, ``landscape.png`` and ``tuned.toml`` (the scenario
@@ -17,9 +17,9 @@ friction outside a narrow band around ``v = 0``; and not so small that the slope
 ``v = 0`` is too stiff for RK4 at 1 ms (the cart's velocity time constant ``M eps / Fs`` is
 2.75 ms at 1e-3 and 0.275 ms at 1e-4, past RK4's stability limit ``h / tau = 2.78``): there the
 surrogate chatters like the exact sign and the objective becomes rough (at 1e-4 the gradient
-and central differences with a 0.1 % step disagree by 26 %; at 1e-3 by 2e-6; with the exact
-sign the gradient is wrong by a factor of 25). The bias of the surrogate is measured, not
-assumed: the exact-friction evaluation is reported next to the smooth objective.
+and central differences with a 0.1 % step in log space disagree by a factor of 18; at 1e-3 by
+6e-4; with the exact sign the gradient is meaningless). The bias of the surrogate is measured,
+not assumed: the exact-friction evaluation is reported next to the smooth objective.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ def tune(
     out: str | Path | None = None,
     log: Callable[[str], None] | None = _stderr,
     record: dict[str, Any] | None = None,
+    output_scenario: Scenario | None = None,
 ) -> dict[str, Any]:
     """Run steps 1-4 of the module docstring.
 
@@ -71,6 +72,9 @@ def tune(
         out: output directory (created); ``None`` writes nothing.
         log: progress sink (one line per call); ``None`` for silence.
         record: extra entries for ``tuned.json`` (provenance).
+        output_scenario: the scenario ``tuned.toml`` writes with the tuned values (default
+            ``scenario``; the CLI passes the scenario as given, before the Monte Carlo
+            horizon settings are applied, so that ``jaxftc simulate`` runs it as before).
 
     Returns:
         The content of ``tuned.json`` (plain Python values).
@@ -82,8 +86,8 @@ def tune(
     objective = obj.Objective(params, config.weights, dist, config.remat)
     train_loop = build(scenario.with_overrides({"friction.smoothing": config.smoothing}))
     exact_loop = build(scenario.with_overrides({"friction.smoothing": 0.0}))
-    train_keys = obj.run_keys(config.training_seeds)
-    held_keys = obj.run_keys(config.heldout_seeds)
+    train_keys = obj.run_keys(config.seed, config.batch)
+    held_keys = obj.run_keys(config.heldout_root, config.heldout_batch)
     dtype = train_loop.params.sample_time.dtype
     timing: dict[str, float] = {}
 
@@ -219,10 +223,14 @@ def tune(
             "friction_smoothing_m_per_s": {"training": config.smoothing, "evaluation": 0.0},
             "distribution": None if dist is None else dist.to_dict(),
             "seeds": {
-                "training": config.training_seeds,
-                "heldout": config.heldout_seeds,
-                "derivation": "run seed s: (noise key, draw key) = "
-                "jax.random.split(jax.random.key(s))",
+                "training": {"root_seed": config.seed, "runs": [0, config.batch - 1]},
+                "heldout": {
+                    "root_seed": config.heldout_root,
+                    "runs": [0, config.heldout_batch - 1],
+                },
+                "derivation": "run i of root seed S (as jaxftc montecarlo): key_i = "
+                "fold_in(key(S), i); scenario draw from fold_in(key_i, 0), noise and "
+                "disturbance from fold_in(key_i, 1)",
             },
             "horizon": {
                 "duration_s": scenario.simulation.duration,
@@ -251,7 +259,8 @@ def tune(
         if grid is not None:
             files["landscape"] = "landscape.png"
             plots.landscape(grid, params, result, out / files["landscape"], initial)
-        atomic_write_bytes(out / files["scenario"], tuned_toml(scenario, params, tuned).encode())
+        base = scenario if output_scenario is None else output_scenario
+        atomic_write_bytes(out / files["scenario"], tuned_toml(base, params, tuned).encode())
         report["files"] = files
         write_json(out / files["json"], report)
     return report
@@ -270,7 +279,7 @@ def _reduction(before: float, after: float) -> float:
 
 
 def _paired(before: np.ndarray, after: np.ndarray) -> dict[str, float]:
-    """Per-run comparison (same seeds): mean difference with its standard error."""
+    """Per-run comparison (same runs): mean difference with its standard error."""
     d = np.asarray(before) - np.asarray(after)
     n = d.size
     se = float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else float("nan")

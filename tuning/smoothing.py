@@ -8,14 +8,24 @@ on the scale the optimiser moves on. Run::
 
     python -m tuning.smoothing [--batch 4] [--duration 6] [--eps 0,1e-4,3e-4,1e-3,3e-3]
 
-Measured (batch 4, 6 s, switch-on at 3 s, default distribution, float64; see the final report
-of issue 4): ``eps = 0`` (exact sign) the gradient is wrong by a factor of about 25 (the
-switching is invisible to it); ``eps = 1e-4`` it is locally right but the objective is rough on
-the 1e-3 scale (26 % off), because ``Fs / eps`` makes the friction too stiff for RK4 at 1 ms
-and the surrogate chatters like the exact sign; ``eps = 3e-4`` and ``1e-3`` agree at both
-steps (to 1e-5 and 2e-6). ``1e-3`` is the smoothest choice that stays well below the Stribeck
-velocity (0.02 m/s), so the surrogate is the real friction outside a narrow band around
-``v = 0``.
+Measured (batch 4, 6 s, compensation on from 0 s, default distribution, float64):
+
+=========  =====================  =====================
+eps (m/s)  rel. error, h = 1e-3   rel. error, h = 1e-5
+=========  =====================  =====================
+0          1.9                    8.5e2
+1e-4       1.8e1                  1.0e-1
+3e-4       5.6e-2                 2.3e-6
+1e-3       6.4e-4                 2.5e-8
+3e-3       2.0e-4                 2.0e-8
+=========  =====================  =====================
+
+With the exact sign the gradient is meaningless (the switching is invisible to it). At 1e-4 the
+slope ``Fs / eps`` is too stiff for RK4 at 1 ms, the surrogate chatters like the exact sign and
+the objective is rough. 1e-3 is the smallest ``eps`` that is smooth on the optimiser's scale,
+and it stays well below the Stribeck velocity (0.02 m/s), so the surrogate is the real friction
+outside a narrow band around ``v = 0``; larger ``eps`` only adds bias (J = 0.0465 at 1e-3,
+0.0419 at 3e-3, 0.0667 with the exact sign on the same runs).
 """
 
 from __future__ import annotations
@@ -43,13 +53,13 @@ def study(eps_values, batch: int = 4, duration: float = 6.0, seed: int = 0) -> l
             {
                 "friction.smoothing": eps,
                 "simulation.duration": duration,
-                "compensator.switch_on": duration / 2,
+                "compensator.switch_on": 0.0,
             }
         )
         ps = resolve(s, ["filter.beta", "filter.lam"], distribution=dist)
         o = obj.Objective(ps, (1.0, 0.0, 0.0), dist, remat=True)
         loop = jaxftc.build(s)
-        keys = obj.run_keys(range(seed, seed + batch))
+        keys = obj.run_keys(seed, batch)
         z = jnp.log(jnp.asarray(ps.initial))
         j, g = obj.value_and_grad(z, o, loop, keys)
         g = np.asarray(g)
