@@ -43,7 +43,9 @@ def run(
     if main:
         store.claim(directory, cfg, resume)
     t_start = time.perf_counter()
-    loop = jaxftc.build(cfg.scenario)
+    # Under jax.distributed, build's own small computations (LQR, design checks) stay local.
+    with jax.default_device(jax.local_devices()[0]):
+        loop = jaxftc.build(cfg.scenario)
     engine = Engine(loop, cfg.distribution, cfg.seed, cfg.chunk_size)
     c, n = engine.chunk_size, cfg.runs
     n_chunks = -(-n // c)
