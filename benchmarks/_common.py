@@ -1,0 +1,218 @@
+"""Shared helpers of the benchmark scripts: device setup, timing, ratios, goals and outputs.
+
+Timing rules (every script): JAX functions are compiled first with ``jit(f).lower(...).compile()``
+and the compile time is reported on its own; then one warm-up call; then ``repeats`` timed calls,
+each ended by ``block_until_ready``. When two implementations are compared they are timed
+*interleaved* (A, B, A, B, ...), and the ratio reported is the median of the per-round ratios:
+on a shared machine a burst of load then hits both sides of a round alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_OUT = HERE / "results"
+
+
+def set_host_devices(n: int) -> None:
+    """Ask XLA for ``n`` CPU devices; must run before ``jax`` is imported."""
+    if "jax" in sys.modules:
+        raise RuntimeError("set_host_devices must be called before importing jax")
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    flags.append(f"--xla_force_host_platform_device_count={n}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--quick", action="store_true", help="small sizes, few repeats (seconds)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory of the results")
+    p.add_argument("--json", type=Path, default=None, help="also write the JSON result here")
+    p.add_argument("--repeats", type=int, default=None, help="timed repeats (default 3/5)")
+    p.add_argument("--worker", type=str, default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def median(xs: Sequence[float]) -> float:
+    s = sorted(xs)
+    n = len(s)
+    if n == 0:
+        return float("nan")
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
+def block(x: Any) -> Any:
+    import jax
+
+    return jax.block_until_ready(x)
+
+
+def compile_jax(fn: Callable, *args, **jit_kwargs):
+    """``(compiled, compile_seconds)`` of ``jax.jit(fn, **jit_kwargs)`` at ``args``."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, **jit_kwargs).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def interleaved(fns: dict[str, Callable[[], Any]], repeats: int, warmup: bool = True):
+    """Time each zero-argument callable ``repeats`` times, round-robin. Returns
+    ``{name: [seconds, ...]}``; each call's result is passed to ``block_until_ready``."""
+    if warmup:
+        for f in fns.values():
+            block(f())
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            block(f())
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def calibrate(fn: Callable[[int], Any], k0: int, budget: float, k_max: int) -> int:
+    """The size ``k`` (``k0 <= k <= k_max``) that makes ``fn(k)`` take about ``budget`` s,
+    from one timed call at ``k0``."""
+    t0 = time.perf_counter()
+    block(fn(k0))
+    per = (time.perf_counter() - t0) / k0
+    return int(max(k0, min(k_max, budget / max(per, 1e-12))))
+
+
+def paired_ratio(slow: Sequence[float], fast: Sequence[float]) -> float:
+    """Median over rounds of ``slow_time / fast_time`` (both per unit of work)."""
+    return median([s / f for s, f in zip(slow, fast, strict=True)])
+
+
+def goal(name: str, value: float, threshold: float, unit: str, where: str = "") -> dict:
+    """A must-show goal: ``value >= threshold``, with a one-line verdict."""
+    ok = bool(value >= threshold)
+    line = (
+        f"GOAL {'PASS' if ok else 'FAIL'}: {name}: {value:.3g}{unit} "
+        f"({'>=' if ok else '<'} {threshold:g}{unit}){' ' + where if where else ''}"
+    )
+    return dict(goal=name, value=value, threshold=threshold, passed=ok, line=line)
+
+
+def fmt(x: float, digits: int = 3) -> str:
+    if x is None or x != x:
+        return "-"
+    if x == 0:
+        return "0"
+    if abs(x) >= 1e6 or abs(x) < 1e-2:
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    out = ["| " + " | ".join(headers) + " |", "| " + " | ".join("---" for _ in headers) + " |"]
+    for r in rows:
+        out.append("| " + " | ".join(fmt(v) if isinstance(v, float) else str(v) for v in r) + " |")
+    return "\n".join(out)
+
+
+def provenance(dtype: str | Sequence[str] | None = None) -> dict:
+    """Machine, CPU, versions and devices (``jaxftc.provenance``), plus the load average, which
+    says how shared the machine was while the benchmark ran."""
+    import jax
+
+    from jaxftc import provenance as pv
+
+    return dict(
+        machine=pv.machine(),
+        versions=pv.versions(),
+        devices=[str(d) for d in jax.devices()],
+        dtype=dtype,
+        load_average=os.getloadavg(),
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        time=time.strftime("%Y-%m-%d %H:%M:%S %z"),
+    )
+
+
+def machine_line(prov: dict) -> str:
+    m = prov["machine"]
+    v = prov["versions"]
+    la = prov.get("load_average")
+    load = f", load average {la[0]:.1f}/{la[1]:.1f}/{la[2]:.1f}" if la else ""
+    return (
+        f"{m['cpu']}, {m['logical_cores']} logical cores, {m['platform']}; "
+        f"jax {v.get('jax')}, jaxlib {v.get('jaxlib')}, numpy {v.get('numpy')}, "
+        f"control {v.get('control')}, Python {v.get('python')}{load}"
+    )
+
+
+def write_outputs(
+    out_dir: Path, stem: str, markdown: str, payload: dict, json_path: Path | None, figure=None
+) -> list[Path]:
+    """Write ``stem.md``, ``stem.json`` and ``stem.png`` (if ``figure``) under ``out_dir``,
+    and the JSON also at ``json_path``. Returns the paths written."""
+    from jaxftc.provenance import atomic_write_bytes, write_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / f"{stem}.md", out_dir / f"{stem}.json"]
+    atomic_write_bytes(paths[0], (markdown.rstrip() + "\n").encode())
+    write_json(paths[1], payload)
+    if json_path is not None:
+        write_json(json_path, payload)
+        paths.append(json_path)
+    if figure is not None:
+        png = out_dir / f"{stem}.png"
+        figure.savefig(png, dpi=120, bbox_inches="tight")
+        paths.append(png)
+    return paths
+
+
+def run_worker(script: Path, spec: dict, env: dict[str, str] | None = None) -> dict:
+    """Run ``script --worker SPEC_JSON`` in a fresh interpreter (its own XLA flags and x64
+    setting) and return the JSON object it prints on its last stdout line."""
+    full_env = dict(os.environ)
+    full_env.update(env or {})
+    proc = subprocess.run(
+        [sys.executable, str(script), "--worker", json.dumps(spec)],
+        env=full_env,
+        stdout=subprocess.PIPE,
+        text=True,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {script.name} {spec} failed with exit code {proc.returncode}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def loop_body_ops(hlo_text: str) -> dict[str, int]:
+    """Kernels per iteration of the while loop with the most of them in a compiled module
+    (``compiled.as_text()``): ``fusion`` kernels and buffer ``copy`` ops."""
+    import re
+
+    bodies = re.findall(r"while\([^)]*\), condition=[^,]+, body=([%\w.\-]+)", hlo_text)
+    best = {"fusion": -1, "copy": -1}
+    for name in bodies:
+        m = re.search(re.escape(name) + r" \([^\n]*\{\n(.*?)\n\}", hlo_text, re.S)
+        if m:
+            counts = {k: len(re.findall(rf" {k}\(", m.group(1))) for k in best}
+            if counts["fusion"] > best["fusion"]:
+                best = counts
+    return best
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

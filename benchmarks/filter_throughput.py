@@ -1,0 +1,369 @@
+"""Filter throughput: the NLGA adaptive filter over recorded streams, in filter-steps/s.
+
+    python benchmarks/filter_throughput.py [--quick] [--json FILE] [--out DIR]
+
+One filter-step is one sample of one stream. ``jaxftc.adaptive_filter.run`` (a ``lax.scan``),
+batched with ``vmap`` over streams, on one CPU device and sharded over all of them, against
+``baselines.numpy_filter_run`` (the same discretisation vectorised over the batch with NumPy)
+and ``baselines.python_filter_run`` (a per-sample loop on Python floats), on the same input in
+the same run, for batch sizes 1 to 65,536 in float32 and float64. The estimates of every
+implementation are checked equal to JAX's (tolerance per dtype, in the table).
+
+The streams are what the filter sees in the closed loop: ``y``, ``M1``, ``M2`` of a jaxftc
+rollout of the default scenario, plus independent measurement noise per stream.
+
+Each dtype runs in its own interpreter (x64 off for float32) with as many XLA CPU devices as
+logical cores. Writes ``filter_throughput.{md,json,png}`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as cm  # noqa: E402
+
+GOAL_RATE = 100e6  # filter-steps/s, float32
+GOAL_RATIO = 5.0  # JAX / NumPy at equal batch and dtype
+SAMPLE_TIME = 1e-3
+TOLERANCE = {"float64": 1e-9, "float32": 2e-3}  # max |dF_hat| / (1 + max |F_hat|)
+
+
+def batches(quick: bool) -> list[int]:
+    return [1, 256, 4096, 65536] if quick else [4**k for k in range(9)]
+
+
+def _streams(dtype: str, n: int, batch: int, seed: int = 0):
+    """``(y, m1, m2)`` of shape ``(n, batch)``: one closed-loop run, tiled in time, plus
+    independent white noise on ``y`` per stream."""
+    import numpy as np
+
+    import jaxftc
+
+    sc = jaxftc.Scenario().with_overrides(
+        {"simulation.duration": 10.0, "compensator.switch_on": 0.0, "simulation.dtype": dtype}
+    )
+    traj, _ = jaxftc.simulate(sc)
+    b = sc.nominal
+    xm = np.asarray(traj.measured_state, np.float64)
+    y0 = xm[:, 1] + b.pole_mass * b.pole_length * xm[:, 3] * np.cos(xm[:, 2]) / (
+        b.cart_mass + b.pole_mass
+    )
+    m2_0 = np.asarray(traj.control, np.float64) / (b.cart_mass + b.pole_mass)
+    idx = np.arange(n) % y0.shape[0]
+    rng = np.random.default_rng(seed)
+    y = (y0[idx, None] + 1e-3 * rng.standard_normal((n, batch))).astype(dtype)
+    m1 = np.full((n, batch), 1.0 / (b.cart_mass + b.pole_mass), dtype)
+    m2 = np.ascontiguousarray(np.broadcast_to(m2_0[idx, None].astype(dtype), (n, batch)))
+    return y, m1, m2
+
+
+def _prefix_run(run, params, streams, k: int):
+    """``run`` on the first ``k`` samples of ``streams``."""
+    return run(params, *(a[:k] for a in streams), SAMPLE_TIME)
+
+
+def worker(spec: dict) -> dict:
+    dtype = spec["dtype"]
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import baselines as bl
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from jaxftc import adaptive_filter as af
+
+    quick, repeats = spec["quick"], spec["repeats"]
+    target = 2**22 if quick else 2**24
+    budget = 0.1 if quick else 0.3
+    params = af.FilterParams(*(jnp.asarray(v, dtype) for v in (12.0, 8.8, 1.0, np.inf)))
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    shard = NamedSharding(mesh, PartitionSpec(None, "batch"))
+    one = jax.sharding.SingleDeviceSharding(devices[0])
+
+    def vmapped(y, m1, m2):
+        return jax.vmap(
+            lambda a, b, c: af.run(params, a, b, c, SAMPLE_TIME)[0], in_axes=1, out_axes=1
+        )(y, m1, m2)
+
+    def sharded(y, m1, m2):
+        spec = PartitionSpec(None, "batch")
+        return jax.shard_map(
+            vmapped, mesh=mesh, in_specs=(spec,) * 3, out_specs=spec, check_vma=False
+        )(y, m1, m2)
+
+    rows, profile = [], {}
+    for batch in spec["batches"]:
+        n = int(min(2**20, max(256, target // batch)))
+        y, m1, m2 = _streams(dtype, n, batch)
+        args1 = [jax.device_put(a, one) for a in (y, m1, m2)]
+        f1, compile1 = cm.compile_jax(vmapped, *args1)
+        fns = {"jax_1": lambda f1=f1, a=args1: f1(*a)}
+        compile_n = None
+        if len(devices) > 1 and batch % len(devices) == 0:
+            args_n = [jax.device_put(a, shard) for a in (y, m1, m2)]
+            fn_, compile_n = cm.compile_jax(sharded, *args_n)
+            fns["jax_n"] = lambda f=fn_, a=args_n: f(*a)
+        numpy_k = partial(_prefix_run, bl.numpy_filter_run, params, (y, m1, m2))
+        n_np = cm.calibrate(numpy_k, 32, budget, n)
+        fns["numpy"] = partial(numpy_k, n_np)
+        n_py = 0
+        if batch == 1 and dtype == "float64":
+            python_k = partial(
+                _prefix_run, bl.python_filter_run, params, (y[:, 0], m1[:, 0], m2[:, 0])
+            )
+            n_py = cm.calibrate(python_k, 256, budget, n)
+            fns["python"] = partial(python_k, n_py)
+        times = cm.interleaved(fns, repeats)
+        steps = {"jax_1": n * batch, "jax_n": n * batch, "numpy": n_np * batch, "python": n_py}
+        rate = {k: steps[k] / cm.median(v) for k, v in times.items()}
+        per_round = {k: [steps[k] / t for t in v] for k, v in times.items()}
+        ratio = {
+            k: cm.median([a / b for a, b in zip(per_round[k], per_round["numpy"], strict=True)])
+            for k in ("jax_1", "jax_n")
+            if k in per_round
+        }
+        # Equality of the estimates, on the samples every implementation ran.
+        est = np.asarray(fns["jax_1"]())
+        ref = numpy_k(n_np)
+        scale = 1.0 + float(np.max(np.abs(est[:n_np])))
+        err_np = float(np.max(np.abs(est[:n_np].astype(np.float64) - ref))) / scale
+        err_py = None
+        if n_py:
+            py = np.asarray(python_k(n_py))
+            err_py = float(np.max(np.abs(est[:n_py, 0] - py))) / scale
+        err_shard = None
+        if "jax_n" in fns:
+            err_shard = float(np.max(np.abs(np.asarray(fns["jax_n"]()) - est)))
+        row = dict(
+            dtype=dtype,
+            batch=batch,
+            n_samples=n,
+            n_samples_numpy=n_np,
+            n_samples_python=n_py,
+            rate_jax_1=rate["jax_1"],
+            rate_jax_n=rate.get("jax_n"),
+            rate_numpy=rate["numpy"],
+            rate_python=rate.get("python"),
+            ratio_jax_1_numpy=ratio["jax_1"],
+            ratio_jax_n_numpy=ratio.get("jax_n"),
+            compile_s_1=compile1,
+            compile_s_n=compile_n,
+            error_numpy=err_np,
+            error_python=err_py,
+            error_sharded=err_shard,
+            tolerance=TOLERANCE[dtype],
+            equal=bool(
+                err_np <= TOLERANCE[dtype]
+                and (err_py is None or err_py <= 1e-12)
+                and (err_shard is None or err_shard == 0.0)
+            ),
+            times=times,
+        )
+        rows.append(row)
+        cm.log(
+            f"[filter {dtype}] B={batch:6d} n={n:7d}: JAX {rate['jax_1'] / 1e6:8.1f} M/s"
+            f" (all devices {(rate.get('jax_n') or float('nan')) / 1e6:8.1f}),"
+            f" NumPy {rate['numpy'] / 1e6:7.2f} M/s, ratio {ratio['jax_1']:6.1f},"
+            f" err {err_np:.1e}"
+        )
+        if batch == max(spec["batches"]) or batch == 1:
+            ops = cm.loop_body_ops(f1.as_text())
+            profile[f"fusions_per_iteration_B{batch}"] = ops["fusion"]
+            profile[f"copies_per_iteration_B{batch}"] = ops["copy"]
+        del y, m1, m2, args1, fns
+
+    # Profile: cost of one scan iteration (from B = 1) and the effect of unrolling the scan.
+    best = max(rows, key=lambda r: r["rate_jax_1"])
+    profile["scan_iteration_ns_B1"] = next(
+        (1e9 / r["rate_jax_1"] for r in rows if r["batch"] == 1), None
+    )
+    profile["best_batch_1_device"] = best["batch"]
+    unroll = {}
+    b = best["batch"]
+    n = int(min(2**20, max(256, target // b)))
+    y, m1, m2 = (jax.device_put(a, one) for a in _streams(dtype, n, b))
+
+    def run_unrolled(y, m1, m2, unroll):
+        coeffs = af.discretize(params, jnp.asarray(SAMPLE_TIME, y.dtype))
+        s0 = jax.tree.map(lambda a: jnp.broadcast_to(a, y.shape[1:]), af.init(params))
+
+        def step(s, inp):
+            return af.update(s, *inp, coeffs), af.friction_estimate(s)
+
+        return jax.lax.scan(step, s0, (y, m1, m2), unroll=unroll)[1]
+
+    for u in (1, 2, 4):
+        f, _ = cm.compile_jax(partial(run_unrolled, unroll=u), y, m1, m2)
+        unroll[str(u)] = partial(f, y, m1, m2)
+    times = cm.interleaved(unroll, repeats)
+    profile["unroll_rate_at_best_batch"] = {k: n * b / cm.median(v) for k, v in times.items()}
+    return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
+
+
+def main(argv=None) -> int:
+    args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    repeats = args.repeats or (3 if args.quick else 5)
+    ncores = os.cpu_count() or 1
+    results = {}
+    t0 = time.perf_counter()
+    for dtype in ("float32", "float64"):
+        spec = dict(dtype=dtype, batches=batches(args.quick), quick=args.quick, repeats=repeats)
+        env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={ncores}"}
+        results[dtype] = cm.run_worker(Path(__file__), spec, env)
+    rows = results["float32"]["rows"] + results["float64"]["rows"]
+    prov = results["float32"]["provenance"]
+    prov["load_average_end"] = os.getloadavg()
+    ndev = len(prov["devices"])
+
+    f32 = results["float32"]["rows"]
+    peak = max(max(r["rate_jax_1"], r["rate_jax_n"] or 0.0) for r in f32)
+    peak_row = max(f32, key=lambda r: max(r["rate_jax_1"], r["rate_jax_n"] or 0.0))
+    goals = [
+        cm.goal(
+            "float32 filter throughput (best batch, all devices)",
+            peak / 1e6,
+            GOAL_RATE / 1e6,
+            " M steps/s",
+            f"at B = {peak_row['batch']}",
+        )
+    ]
+    for dtype in ("float32", "float64"):
+        rs = results[dtype]["rows"]
+        worst = min(rs, key=lambda r: r["ratio_jax_1_numpy"])
+        fails = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] < GOAL_RATIO]
+        where = f"(min over B, at B = {worst['batch']}; one core each)"
+        if fails:
+            where += f"; below 5x at B = {fails}"
+        goals.append(
+            cm.goal(
+                f"{dtype} JAX / NumPy at equal batch",
+                worst["ratio_jax_1_numpy"],
+                GOAL_RATIO,
+                "x",
+                where,
+            )
+        )
+    all_equal = all(r["equal"] for r in rows)
+
+    headers = [
+        "dtype",
+        "batch",
+        "samples",
+        "JAX 1 dev (M/s)",
+        f"JAX {ndev} dev (M/s)",
+        "NumPy (M/s)",
+        "Python (M/s)",
+        "JAX/NumPy",
+        f"JAX {ndev} dev/NumPy",
+        "compile (s)",
+        "max rel. err vs NumPy",
+    ]
+    table = cm.markdown_table(
+        headers,
+        [
+            [
+                r["dtype"],
+                r["batch"],
+                r["n_samples"],
+                r["rate_jax_1"] / 1e6,
+                (r["rate_jax_n"] or float("nan")) / 1e6,
+                r["rate_numpy"] / 1e6,
+                (r["rate_python"] or float("nan")) / 1e6,
+                r["ratio_jax_1_numpy"],
+                r["ratio_jax_n_numpy"] or float("nan"),
+                r["compile_s_1"],
+                r["error_numpy"],
+            ]
+            for r in rows
+        ],
+    )
+    prof_lines = []
+    for dtype in ("float32", "float64"):
+        p = results[dtype]["profile"]
+        unroll = ", ".join(
+            f"unroll={k}: {v / 1e6:.0f} M/s" for k, v in p["unroll_rate_at_best_batch"].items()
+        )
+        prof_lines.append(
+            f"- {dtype}: one scan iteration at B = 1 costs {cm.fmt(p['scan_iteration_ns_B1'])} ns; "
+            f"{p.get('fusions_per_iteration_B1')} fusion kernels and "
+            f"{p.get('copies_per_iteration_B1')} buffer copies per iteration; best single-device "
+            f"batch {p['best_batch_1_device']}: {unroll}"
+        )
+    md = "\n".join(
+        [
+            "# Filter throughput (filter-steps/s)",
+            "",
+            f"Machine: {cm.machine_line(prov)}. Devices: {ndev} XLA CPU devices.",
+            "Shared machine: other work ran at the same time; ratios are medians of interleaved "
+            "rounds.",
+            "",
+            table,
+            "",
+            f"JAX: `vmap` of `jaxftc.adaptive_filter.run` over the streams; {ndev} dev: the batch "
+            "sharded over the devices with `shard_map`. NumPy: "
+            "`baselines.numpy_filter_run`, vectorised over the batch, one core. Python: per-sample "
+            "loop on floats (float64), B = 1.",
+            "",
+            f"Estimates equal to NumPy's (and the Python loop's, 1e-12) within tolerance "
+            f"{TOLERANCE}: {'yes' if all_equal else 'NO'}.",
+            "",
+            "## Goals",
+            "",
+            *[f"- {g['line']}" for g in goals],
+            "",
+            "## Profile",
+            "",
+            *prof_lines,
+        ]
+    )
+    plt = cm.figure()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for dtype, style in (("float32", "-"), ("float64", "--")):
+        rs = results[dtype]["rows"]
+        bs = [r["batch"] for r in rs]
+        ax.plot(bs, [r["rate_jax_1"] for r in rs], "o" + style, c="C0", label=f"JAX 1 dev {dtype}")
+        sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
+        if sh:
+            ax.plot(*zip(*sh, strict=True), "s" + style, c="C2", label=f"JAX {ndev} dev {dtype}")
+        ax.plot(bs, [r["rate_numpy"] for r in rs], "^" + style, c="C1", label=f"NumPy {dtype}")
+        py = [(r["batch"], r["rate_python"]) for r in rs if r["rate_python"]]
+        if py:
+            ax.plot(*zip(*py, strict=True), "kx", ms=9, label="pure Python (float64)")
+    ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label="goal 100 M/s (float32)")
+    ax.set(xscale="log", yscale="log", xlabel="batch (streams)", ylabel="filter-steps/s")
+    ax.set_title("NLGA adaptive filter throughput")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    payload = dict(
+        benchmark="filter_throughput",
+        quick=args.quick,
+        repeats=repeats,
+        provenance=prov,
+        rows=rows,
+        profile={k: v["profile"] for k, v in results.items()},
+        goals=goals,
+        estimates_equal=all_equal,
+        wall_s=time.perf_counter() - t0,
+    )
+    for p in cm.write_outputs(args.out, "filter_throughput", md, payload, args.json, fig):
+        cm.log(f"wrote {p}")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
