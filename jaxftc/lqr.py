@@ -26,7 +26,7 @@ def linearize(params: plant.CartPoleParams, cart_position: float = 0.0):
     def f(x, u):
         return plant.vector_field(x, u, 0.0 * u, 0.0 * u, params)
 
-    with jax.default_device(jax.devices("cpu")[0]):
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
         a = jax.jacfwd(f, argnums=0)(jnp.asarray(x0), jnp.asarray(0.0))
         b = jax.jacfwd(f, argnums=1)(jnp.asarray(x0), jnp.asarray(0.0))
     return np.asarray(a, np.float64), np.asarray(b, np.float64).reshape(4, 1)
