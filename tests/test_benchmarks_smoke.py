@@ -1,0 +1,135 @@
+"""The benchmark baselines (benchmarks/baselines.py) are independent implementations of the
+filter and the closed loop, written from MODEL.md: they must agree with jaxftc on a tiny case.
+That makes them a cross-check of jaxftc as well as a fair speed reference."""
+
+import importlib
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxftc
+from jaxftc import adaptive_filter as af
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name):
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    return importlib.import_module(name)
+
+
+bl = _load("baselines")
+cm = _load("_common")
+
+
+def _scenario(n, **extra):
+    over = {
+        "simulation.duration": n * 1e-3,
+        "compensator.switch_on": 0.05,
+        "simulation.dtype": "float64",
+    }
+    over.update(extra)
+    return jaxftc.Scenario().with_overrides(over)
+
+
+def test_filter_numpy_and_python_equal_jaxftc():
+    rng = np.random.default_rng(0)
+    n, batch = 400, 3
+    y = 0.05 * np.sin(np.arange(n)[:, None] * 0.01 + np.arange(batch)) + 1e-3 * rng.normal(
+        size=(n, batch)
+    )
+    m1 = np.full((n, batch), 1 / 1.1)
+    m2 = rng.normal(size=(n, batch)) * 0.1
+    params = af.FilterParams(*(jnp.asarray(v, jnp.float64) for v in (12.0, 8.8, 1.0, 50.0)))
+    est = np.asarray(
+        jax.vmap(lambda a, b, c: af.run(params, a, b, c, 1e-3)[0], in_axes=1, out_axes=1)(y, m1, m2)
+    )
+    assert np.max(np.abs(est)) > 1e-3  # the estimate moves
+    ref = bl.numpy_filter_run(params, y, m1, m2, 1e-3)
+    np.testing.assert_allclose(ref, est, rtol=0, atol=1e-12)
+    py = bl.python_filter_run(params, y[:, 1], m1[:, 1], m2[:, 1], 1e-3)
+    np.testing.assert_allclose(py, est[:, 1], rtol=0, atol=1e-12)
+
+
+def test_filter_numpy_float32_stays_float32():
+    params = af.FilterParams(*(jnp.asarray(v, jnp.float32) for v in (12.0, 8.8, 1.0, np.inf)))
+    y = np.ones((10, 2), np.float32)
+    out = bl.numpy_filter_run(params, y, y, y, 1e-3)
+    assert out.dtype == np.float32
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    n, batch = 300, 2
+    loop = jaxftc.build(_scenario(n, **{"initial.state": [0.05, 0.0, 0.02, 0.0]}))
+    keys = jax.random.split(jax.random.key(3), batch)
+    traj, met = jax.jit(jax.vmap(jaxftc.rollout, in_axes=(None, 0)))(loop, keys)
+    return loop, traj, met
+
+
+def test_numpy_closed_loop_equals_jaxftc(recorded):
+    loop, traj, met = recorded
+    noise, torque = bl.realisation(traj)
+    c = bl.loop_constants(loop)
+    m, rec = bl.numpy_closed_loop(c, 2, bl.noise_from_arrays(noise, torque), record=True)
+    state = np.transpose(rec["state"], (2, 0, 1))
+    assert np.ptp(np.asarray(traj.state)[..., 0]) > 1e-3  # the cart moves
+    np.testing.assert_allclose(state, traj.state, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rec["control"].T, traj.control, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(
+        rec["friction_estimate"].T, traj.friction_estimate, rtol=0, atol=1e-11
+    )
+    for k in ("tracking_rmse", "friction_estimate_rmse", "control_effort", "max_abs_angle"):
+        np.testing.assert_allclose(m[k], getattr(met, k), rtol=1e-11, atol=1e-14)
+
+
+def test_python_control_discrete_equals_jaxftc(recorded):
+    loop, traj, _ = recorded
+    noise, torque = bl.realisation(traj)
+    c = bl.loop_constants(loop)
+    _, xs, fh = bl.python_control_discrete(c, noise[1], torque[1])
+    np.testing.assert_allclose(xs, traj.state[1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fh, traj.friction_estimate[1], rtol=0, atol=1e-11)
+
+
+def test_python_control_continuous_matches_rk4_on_smooth_loop():
+    n = 150
+    loop = jaxftc.build(
+        _scenario(
+            n,
+            **{
+                "friction.smoothing": 1e-2,
+                "noise.state_std": [0.0, 0.0, 0.0, 0.0],
+                "disturbance.std": 0.0,
+                "initial.state": [0.05, 0.0, 0.02, 0.0],
+            },
+        )
+    )
+    traj, _ = jax.jit(jaxftc.rollout)(loop, jax.random.key(0))
+    c = bl.loop_constants(loop)
+    _, xs, _ = bl.python_control_continuous(c, np.zeros((n, 4)), np.zeros(n))
+    ref = np.asarray(traj.state)
+    assert np.max(np.abs(ref[:, 2])) > 1e-3
+    # RK4 at 1 ms against an adaptive solver at rtol 1e-6: the same ODE to well below 1e-7.
+    np.testing.assert_allclose(xs, ref, rtol=0, atol=1e-7)
+
+
+def test_baseline_rejects_unsupported_loop():
+    loop = jaxftc.build(_scenario(100, **{"reference.kind": "sine"}))
+    with pytest.raises(ValueError, match="sawtooth"):
+        bl.loop_constants(loop)
+
+
+def test_slopes_and_goal_helpers():
+    sc = _load("scaling")
+    s = sc.slopes([1, 2, 4, 8], [3.0, 6.0, 12.0, 24.0])
+    assert s["upper_half"] == pytest.approx(1.0)
+    assert s["local"] == pytest.approx([1.0, 1.0, 1.0])
+    g = cm.goal("x", 4.0, 5.0, "x")
+    assert not g["passed"] and g["line"].startswith("GOAL FAIL")
+    assert cm.paired_ratio([2.0, 4.0, 9.0], [1.0, 1.0, 1.0]) == 4.0
