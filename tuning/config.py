@@ -65,7 +65,7 @@ class TuningConfig:
     optimizer: str = "adam"
     clip_norm: float = 1.0
     tolerance: float = 1e-4
-    patience: int = 10
+    patience: int = 30
     gradient_tolerance: float = 1e-2
     batch: int = 64
     heldout_batch: int = 64
