@@ -18,6 +18,7 @@ from tuning import objective as obj
 from tuning.config import TuningConfig
 from tuning.optimize import minimize, projected_gradient
 from tuning.parameters import TUNABLE, canonical, resolve, scenario_value
+from tuning.setting import monte_carlo_setting
 
 SHORT = {"simulation.duration": 1.0, "compensator.switch_on": 0.5}
 
@@ -114,6 +115,43 @@ def test_a_plant_parameter_the_distribution_overwrites_is_refused():
     )
     with pytest.raises(ScenarioError, match="absolute terms"):
         resolve(Scenario(), ["friction.viscous"], distribution=absolute)
+
+
+# -- the Monte Carlo setting -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "table",
+    [
+        None,
+        {"runs": 10, "seed": 4, "chunk_size": 8, "envelope_runs": 2, "envelope_samples": 3},
+        {"duration": 40, "switch_on": 20, "divergence_angle": "inf", "divergence_position": 2},
+        {"coulomb": {"family": "lognormal", "median": 1.2, "sigma": 0.3}, "pole_length": 1.05},
+    ],
+)
+def test_the_runs_are_those_of_jaxftc_montecarlo(table):
+    montecarlo = pytest.importorskip("montecarlo")
+    if table and table.get("divergence_angle") == "inf":
+        table = table | {"divergence_angle": float("inf")}
+    s = Scenario().with_overrides({"filter.bandwidth": 9.0})
+    ours, dist = monte_carlo_setting(s, table)
+    theirs = montecarlo.from_tables(s, table)
+    assert dist == theirs.distribution
+    assert ours.with_overrides({"simulation.seed": theirs.seed}) == theirs.scenario
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ({"duration": 0}, r"montecarlo.duration = 0.0: must be a number > 0"),
+        ({"switch_on": -1}, r"montecarlo.switch_on = -1.0: must be a number >= 0"),
+        ({"divergence_angle": "big"}, r"montecarlo.divergence_angle = 'big'"),
+        ({"masss": 1.0}, r"montecarlo.masss: unknown parameter"),
+    ],
+)
+def test_bad_monte_carlo_settings(table, match):
+    with pytest.raises(ScenarioError, match=match):
+        monte_carlo_setting(Scenario(), table)
 
 
 # -- settings -----------------------------------------------------------------------------------

@@ -21,3 +21,4 @@ from .parameters import TUNABLE as TUNABLE
 from .parameters import ParameterSet as ParameterSet
 from .parameters import resolve as resolve
 from .run import tune as tune
+from .setting import monte_carlo_setting as monte_carlo_setting

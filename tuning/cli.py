@@ -4,7 +4,7 @@ Settings come from the scenario TOML's ``[tuning]`` table, ``--set tuning.key=va
 options below (in increasing precedence). The runs are those of ``jaxftc montecarlo`` for the
 same ``[montecarlo]`` table (its distribution *and* its horizon settings: by default 20 s with
 the compensation on from 0 s and divergence limits of 1 rad and 5 m; see
-:func:`montecarlo.from_tables`), so the tuned gains are tuned for what the Monte Carlo measures;
+:mod:`tuning.setting`), so the tuned gains are tuned for what the Monte Carlo measures;
 with ``--no-distribution`` they are the scenario as given, differing only by noise. Bad input is
 one line on stderr and exit code 2, before anything is compiled.
 """
@@ -123,13 +123,11 @@ def cmd_tune(args) -> int:
     enable_dtype(scenario.simulation.dtype)
 
     from .run import tune
+    from .setting import monte_carlo_setting
 
     run_scenario, dist = scenario, None
     if config.distribution:
-        from montecarlo import from_tables
-
-        mc = from_tables(scenario, extras.get("montecarlo"))
-        run_scenario, dist = mc.scenario, mc.distribution
+        run_scenario, dist = monte_carlo_setting(scenario, extras.get("montecarlo"))
     out = Path(args.out)
     record = provenance(run_scenario, seed=config.seed)
     try:
