@@ -22,6 +22,19 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results"
 
+# XLA:CPU runs each kernel of a loop body as a separate "thunk" (~0.1 us each); a loop whose
+# buffers total less than ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default) is
+# compiled into one kernel instead. Raising the threshold compiles the whole scan into one
+# kernel: the per-step overhead disappears, which matters at small batch sizes.
+FUSED_LOOP_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+XLA_MODES = {"default": "", "fused-loop": FUSED_LOOP_FLAG}
+
+
+def xla_env(mode: str, devices: int) -> dict[str, str]:
+    """Environment of a worker process: ``devices`` XLA CPU devices and the ``mode`` flags."""
+    flags = f"--xla_force_host_platform_device_count={devices} {XLA_MODES[mode]}".strip()
+    return {"XLA_FLAGS": flags}
+
 
 def set_host_devices(n: int) -> None:
     """Ask XLA for ``n`` CPU devices; must run before ``jax`` is imported."""

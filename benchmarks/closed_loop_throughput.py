@@ -47,7 +47,10 @@ GOAL_NUMPY = 5.0
 GOAL_PYTHON_CONTROL = 1000.0
 SAMPLE_TIME = 1e-3
 # Cross-check tolerances: max |difference| of each state component / (1 + max |component|).
-TOL_SAME_DISCRETISATION = {"float64": 1e-9, "float32": 1e-3}
+# float32: rounding differences are ~1e-7, but where the cart velocity is within rounding of 0
+# the two implementations can take the other branch of sign(v) once: a jump of
+# (Fs or Fc) T / M ~ 4e-4 m/s in the velocity, which then decays.
+TOL_SAME_DISCRETISATION = {"float64": 1e-9, "float32": 5e-3}
 TOL_CONTINUOUS = 1e-7
 
 
@@ -203,8 +206,8 @@ def worker(spec: dict) -> dict:
     import jaxftc
 
     quick, repeats = spec["quick"], spec["repeats"]
-    target = 2**19 if quick else 2**21
-    budget = 0.15 if quick else 0.4
+    target = 2**19 if quick else 2**20
+    budget = 0.15 if quick else 0.3
     devices = jax.devices()
     mesh = Mesh(np.array(devices), ("batch",))
     one = jax.sharding.SingleDeviceSharding(devices[0])
@@ -213,7 +216,7 @@ def worker(spec: dict) -> dict:
     rows = []
     prof = None
     for batch in spec["batches"]:
-        n = int(min(20000, max(256, target // batch)))
+        n = int(min(40000, max(256, target // batch)))
         loop = jaxftc.build(scenario(dtype, n))
         keys = jax.random.split(jax.random.key(0), batch)
         loop1, keys1 = jax.device_put(loop, one), jax.device_put(keys, one)
@@ -315,6 +318,9 @@ def worker(spec: dict) -> dict:
     )
 
 
+MODES = tuple(cm.XLA_MODES)
+
+
 def main(argv=None) -> int:
     args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
     if args.worker:
@@ -324,65 +330,76 @@ def main(argv=None) -> int:
     ncores = os.cpu_count() or 1
     t0 = time.perf_counter()
     results = {}
-    for dtype in ("float32", "float64"):
-        spec = dict(dtype=dtype, batches=batches(args.quick), quick=args.quick, repeats=repeats)
-        env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={ncores}"}
-        results[dtype] = cm.run_worker(Path(__file__), spec, env)
-    prov = results["float32"]["provenance"]
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            spec = dict(dtype=dtype, batches=batches(args.quick), quick=args.quick, repeats=repeats)
+            cm.log(f"== closed loop {dtype}, XLA {mode}")
+            res = cm.run_worker(Path(__file__), spec, cm.xla_env(mode, ncores))
+            for r in res["rows"]:
+                r["xla"] = mode
+            results[dtype, mode] = res
+    prov = results["float32", "default"]["provenance"]
     prov["load_average_end"] = os.getloadavg()
+    prov["xla_modes"] = cm.XLA_MODES
     ndev = len(prov["devices"])
-    rows = results["float32"]["rows"] + results["float64"]["rows"]
+    rows = [r for res in results.values() for r in res["rows"]]
 
     def best(r):
         return max(r["rate_jax_1"], r["rate_jax_n"] or 0.0)
 
     goals = []
-    for dtype in ("float32", "float64"):
-        rs = results[dtype]["rows"]
-        worst = min(rs, key=lambda r: r["ratio_jax_1_numpy"])
-        passing = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] >= GOAL_NUMPY]
-        failing = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] < GOAL_NUMPY]
-        where = f"(min over B, at B = {worst['batch']}; one core each)"
-        if failing:
-            where += f"; >= 5x at B = {passing}, below at B = {failing}"
-        goals.append(
-            cm.goal(
-                f"{dtype} rollout / NumPy batched RK4 at equal batch",
-                worst["ratio_jax_1_numpy"],
-                GOAL_NUMPY,
-                "x",
-                where,
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            rs = results[dtype, mode]["rows"]
+            worst = min(rs, key=lambda r: r["ratio_jax_1_numpy"])
+            passing = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] >= GOAL_NUMPY]
+            failing = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] < GOAL_NUMPY]
+            where = f"(min over B, at B = {worst['batch']}; one core each)"
+            if failing:
+                where += f"; >= 5x at B = {passing}, below at B = {failing}"
+            goals.append(
+                cm.goal(
+                    f"{dtype} rollout / NumPy batched RK4 at equal batch (XLA {mode})",
+                    worst["ratio_jax_1_numpy"],
+                    GOAL_NUMPY,
+                    "x",
+                    where,
+                )
             )
-        )
-    pc = results["float64"]["python_control"]
-    rs64 = results["float64"]["rows"]
-    top = max(rs64, key=best)
+    labels = {
+        "discrete": "python-control, one discrete-time nlsys (RK4 inside)",
+        "continuous": "python-control, continuous nlsys + solve_ivp per sample (ZOH)",
+    }
     pc_rows = []
-    for name, label in (
-        ("discrete", "python-control, one discrete-time nlsys (RK4 inside)"),
-        ("continuous", "python-control, continuous nlsys + solve_ivp per sample (ZOH)"),
-    ):
-        rate = pc["rate"][name]
-        pc_rows.append(
-            [
-                label,
-                pc["n_steps"][name],
-                rate,
-                pc["rate"]["jax_1"] / rate,
-                best(top) / rate,
-            ]
-        )
-        goals.append(
-            cm.goal(
-                f"float64 jaxftc (best batch) / {label} per simulated step",
-                best(top) / rate,
-                GOAL_PYTHON_CONTROL,
-                "x",
-                f"(jaxftc at B = {top['batch']}; B = 1 alone: {pc['rate']['jax_1'] / rate:.0f}x)",
+    for mode in MODES:
+        pc = results["float64", mode]["python_control"]
+        top = max(results["float64", mode]["rows"], key=best)
+        for name, label in labels.items():
+            rate = pc["rate"][name]
+            pc_rows.append(
+                [
+                    mode,
+                    label,
+                    pc["n_steps"][name],
+                    rate,
+                    pc["rate"]["jax_1"] / rate,
+                    top["batch"],
+                    best(top) / rate,
+                ]
             )
-        )
+            goals.append(
+                cm.goal(
+                    f"float64 jaxftc (best batch) / {label} per simulated step (XLA {mode})",
+                    best(top) / rate,
+                    GOAL_PYTHON_CONTROL,
+                    "x",
+                    f"(jaxftc at B = {top['batch']}; B = 1 alone: "
+                    f"{pc['rate']['jax_1'] / rate:.0f}x)",
+                )
+            )
     table = cm.markdown_table(
         [
+            "XLA",
             "dtype",
             "batch",
             "steps/run",
@@ -395,6 +412,7 @@ def main(argv=None) -> int:
         ],
         [
             [
+                r["xla"],
                 r["dtype"],
                 r["batch"],
                 r["n_steps"],
@@ -410,52 +428,69 @@ def main(argv=None) -> int:
     )
     pc_table = cm.markdown_table(
         [
+            "XLA (jaxftc)",
             "one run, float64",
             "steps timed",
             "steps/s",
             "jaxftc B=1 / it",
-            f"jaxftc best (B={top['batch']}) / it",
+            "best jaxftc batch",
+            "jaxftc best / it",
         ],
         pc_rows,
     )
     check_lines = []
-    for dtype in ("float32", "float64"):
-        ch = results[dtype]["checks"]
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            ch = results[dtype, mode]["checks"]
+            check_lines.append(
+                f"- XLA {mode}, {dtype}, NumPy vs jaxftc ({ch['batch']} runs x {ch['n_steps']} "
+                f"steps, same noise): max state error {cm.fmt(max(ch['numpy_state_error']))}, "
+                f"friction estimate {cm.fmt(ch['numpy_estimate_error'])}, metrics "
+                f"{cm.fmt(max(ch['numpy_metric_error'].values()))} (relative to 1 + max |value|; "
+                f"tolerance {ch['numpy_tolerance']:g}): {'PASS' if ch['numpy_ok'] else 'FAIL'}"
+            )
+        ch = results["float64", mode]["checks"]
         check_lines.append(
-            f"- {dtype}, NumPy vs jaxftc ({ch['batch']} runs x {ch['n_steps']} steps, same "
-            f"noise): max state error {cm.fmt(max(ch['numpy_state_error']))}, friction estimate "
-            f"{cm.fmt(ch['numpy_estimate_error'])}, metrics "
-            f"{cm.fmt(max(ch['numpy_metric_error'].values()))} (relative to 1 + max |value|; "
-            f"tolerance {ch['numpy_tolerance']:g}): {'PASS' if ch['numpy_ok'] else 'FAIL'}"
+            f"- XLA {mode}, float64, python-control discrete vs jaxftc (same noise): max state "
+            f"error {cm.fmt(max(ch['python_control_discrete_state_error']))}, friction estimate "
+            f"{cm.fmt(ch['python_control_discrete_estimate_error'])}: "
+            f"{'PASS' if ch['python_control_discrete_ok'] else 'FAIL'}"
         )
-    ch = results["float64"]["checks"]
-    check_lines.append(
-        f"- float64, python-control discrete vs jaxftc (same noise): max state error "
-        f"{cm.fmt(max(ch['python_control_discrete_state_error']))}, friction estimate "
-        f"{cm.fmt(ch['python_control_discrete_estimate_error'])}: "
-        f"{'PASS' if ch['python_control_discrete_ok'] else 'FAIL'}"
-    )
-    check_lines.append(
-        f"- float64, python-control continuous (solve_ivp RK45, rtol 1e-6, atol 1e-9) vs jaxftc "
-        f"(RK4, 1 ms),"
-        f" {ch['python_control_continuous_n_steps']} steps, no noise, friction smoothing 1e-2: "
-        f"max state error {cm.fmt(max(ch['python_control_continuous_state_error']))}, friction "
-        f"estimate {cm.fmt(ch['python_control_continuous_estimate_error'])} (tolerance "
-        f"{TOL_CONTINUOUS:g}): {'PASS' if ch['python_control_continuous_ok'] else 'FAIL'}"
-    )
+        check_lines.append(
+            f"- XLA {mode}, float64, python-control continuous (solve_ivp RK45, rtol 1e-6, atol "
+            f"1e-9) vs jaxftc (RK4, 1 ms), {ch['python_control_continuous_n_steps']} steps, no "
+            f"noise, friction smoothing 1e-2: max state error "
+            f"{cm.fmt(max(ch['python_control_continuous_state_error']))}, friction estimate "
+            f"{cm.fmt(ch['python_control_continuous_estimate_error'])} (tolerance "
+            f"{TOL_CONTINUOUS:g}): {'PASS' if ch['python_control_continuous_ok'] else 'FAIL'}"
+        )
     prof_lines = []
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            p = results[dtype, mode]["profile"]
+            el = p["elementwise_ns_per_element"]
+            noise = p["noise_ns_per_run_step"]
+            prof_lines.append(
+                f"- XLA {mode}, {dtype}, B = {p['batch']}: jaxftc "
+                f"{p['jaxftc_ns_per_run_step']:.0f} ns per run-step, of which the noise draw "
+                f"(threefry, 5 normals) {noise['jax']:.0f} ns; NumPy "
+                f"{p['numpy_ns_per_run_step']:.0f} ns, of which its draw (PCG64) "
+                f"{noise['numpy']:.0f} ns. Scan body: {p['kernels_per_iteration']['fusion']} "
+                f"fusion kernels and {p['kernels_per_iteration']['copy']} copies per step. "
+                "ns/element XLA vs NumPy: "
+                + ", ".join(f"{k} {v['jax']:.2f} vs {v['numpy']:.2f}" for k, v in el.items())
+            )
     for dtype in ("float32", "float64"):
-        p = results[dtype]["profile"]
-        el = p["elementwise_ns_per_element"]
-        noise = p["noise_ns_per_run_step"]
+        per_step = {
+            mode: {r["batch"]: 1e9 / r["rate_jax_1"] for r in results[dtype, mode]["rows"]}
+            for mode in MODES
+        }
         prof_lines.append(
-            f"- {dtype}, B = {p['batch']}: jaxftc {p['jaxftc_ns_per_run_step']:.0f} ns per "
-            f"run-step, of which the noise draw (threefry, 5 normals) "
-            f"{noise['jax']:.0f} ns; NumPy {p['numpy_ns_per_run_step']:.0f} ns, of which its "
-            f"draw (PCG64) {noise['numpy']:.0f} ns. Scan body: "
-            f"{p['kernels_per_iteration']['fusion']} fusion kernels and "
-            f"{p['kernels_per_iteration']['copy']} copies per step. ns/element XLA vs NumPy: "
-            + ", ".join(f"{k} {v['jax']:.2f} vs {v['numpy']:.2f}" for k, v in el.items())
+            f"- {dtype}, ns per run-step (1 device), default vs fused-loop: "
+            + ", ".join(
+                f"B={b}: {per_step['default'][b]:.0f} vs {per_step['fused-loop'][b]:.0f}"
+                for b in per_step["default"]
+            )
         )
     md = "\n".join(
         [
@@ -466,6 +501,11 @@ def main(argv=None) -> int:
             "rounds.",
             "",
             table,
+            "",
+            "XLA `default`: no flags; `fused-loop`: "
+            f"`XLA_FLAGS={cm.FUSED_LOOP_FLAG}` (the scan compiled into one kernel). "
+            "NumPy and python-control are timed in the same process as the jaxftc row they are "
+            "compared with.",
             "",
             pc_table,
             "",
@@ -483,32 +523,44 @@ def main(argv=None) -> int:
         ]
     )
     plt = cm.figure()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for dtype, style in (("float32", "-"), ("float64", "--")):
-        rs = results[dtype]["rows"]
-        bs = [r["batch"] for r in rs]
+    fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    for ax, dtype in zip(axs, ("float32", "float64"), strict=True):
+        for mode, style in (("default", "-"), ("fused-loop", "--")):
+            rs = results[dtype, mode]["rows"]
+            bs = [r["batch"] for r in rs]
+            ax.plot(
+                bs,
+                [r["rate_jax_1"] for r in rs],
+                "o" + style,
+                c="C0",
+                label=f"jaxftc 1 dev, {mode}",
+            )
+            sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
+            if sh:
+                ax.plot(
+                    *zip(*sh, strict=True), "s" + style, c="C2", label=f"jaxftc {ndev} dev, {mode}"
+                )
+        rs = results[dtype, "default"]["rows"]
         ax.plot(
-            bs, [r["rate_jax_1"] for r in rs], "o" + style, c="C0", label=f"jaxftc 1 dev {dtype}"
+            [r["batch"] for r in rs], [r["rate_numpy"] for r in rs], "^-", c="C1", label="NumPy RK4"
         )
-        sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
-        if sh:
-            ax.plot(*zip(*sh, strict=True), "s" + style, c="C2", label=f"jaxftc {ndev} dev {dtype}")
-        ax.plot(bs, [r["rate_numpy"] for r in rs], "^" + style, c="C1", label=f"NumPy RK4 {dtype}")
-    ax.plot([1], [pc["rate"]["discrete"]], "kx", ms=9, label="python-control discrete (float64)")
-    ax.plot([1], [pc["rate"]["continuous"]], "k+", ms=11, label="python-control continuous")
-    ax.set(xscale="log", yscale="log", xlabel="batch (runs)", ylabel="run-steps/s")
-    ax.set_title("Closed-loop throughput")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+        if dtype == "float64":
+            pc = results["float64", "default"]["python_control"]
+            ax.plot([1], [pc["rate"]["discrete"]], "kx", ms=9, label="python-control discrete")
+            ax.plot([1], [pc["rate"]["continuous"]], "k+", ms=11, label="python-control continuous")
+        ax.set(xscale="log", yscale="log", xlabel="batch (runs)", title=f"closed loop, {dtype}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    axs[0].set_ylabel("run-steps/s")
     payload = dict(
         benchmark="closed_loop_throughput",
         quick=args.quick,
         repeats=repeats,
         provenance=prov,
         rows=rows,
-        python_control=pc,
-        checks={k: v["checks"] for k, v in results.items()},
-        profile={k: v["profile"] for k, v in results.items()},
+        python_control={m: results["float64", m]["python_control"] for m in MODES},
+        checks={f"{d}/{m}": v["checks"] for (d, m), v in results.items()},
+        profile={f"{d}/{m}": v["profile"] for (d, m), v in results.items()},
         goals=goals,
         wall_s=time.perf_counter() - t0,
     )

@@ -84,7 +84,7 @@ def worker(spec: dict) -> dict:
 
     quick, repeats = spec["quick"], spec["repeats"]
     target = 2**22 if quick else 2**24
-    budget = 0.1 if quick else 0.3
+    budget = 0.1 if quick else 0.2
     params = af.FilterParams(*(jnp.asarray(v, dtype) for v in (12.0, 8.8, 1.0, np.inf)))
     devices = jax.devices()
     mesh = Mesh(np.array(devices), ("batch",))
@@ -183,6 +183,8 @@ def worker(spec: dict) -> dict:
             profile[f"copies_per_iteration_B{batch}"] = ops["copy"]
         del y, m1, m2, args1, fns
 
+    if not spec.get("profile", True):
+        return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
     # Profile: cost of one scan iteration (from B = 1) and the effect of unrolling the scan.
     best = max(rows, key=lambda r: r["rate_jax_1"])
     profile["scan_iteration_ns_B1"] = next(
@@ -211,6 +213,9 @@ def worker(spec: dict) -> dict:
     return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
 
 
+MODES = tuple(cm.XLA_MODES)
+
+
 def main(argv=None) -> int:
     args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
     if args.worker:
@@ -220,46 +225,63 @@ def main(argv=None) -> int:
     ncores = os.cpu_count() or 1
     results = {}
     t0 = time.perf_counter()
-    for dtype in ("float32", "float64"):
-        spec = dict(dtype=dtype, batches=batches(args.quick), quick=args.quick, repeats=repeats)
-        env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={ncores}"}
-        results[dtype] = cm.run_worker(Path(__file__), spec, env)
-    rows = results["float32"]["rows"] + results["float64"]["rows"]
-    prov = results["float32"]["provenance"]
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            spec = dict(
+                dtype=dtype,
+                batches=batches(args.quick),
+                quick=args.quick,
+                repeats=repeats,
+                profile=mode == "default",
+            )
+            cm.log(f"== filter {dtype}, XLA {mode}")
+            res = cm.run_worker(Path(__file__), spec, cm.xla_env(mode, ncores))
+            for r in res["rows"]:
+                r["xla"] = mode
+            results[dtype, mode] = res
+    rows = [r for res in results.values() for r in res["rows"]]
+    prov = results["float32", "default"]["provenance"]
     prov["load_average_end"] = os.getloadavg()
+    prov["xla_modes"] = cm.XLA_MODES
     ndev = len(prov["devices"])
 
-    f32 = results["float32"]["rows"]
-    peak = max(max(r["rate_jax_1"], r["rate_jax_n"] or 0.0) for r in f32)
-    peak_row = max(f32, key=lambda r: max(r["rate_jax_1"], r["rate_jax_n"] or 0.0))
-    goals = [
-        cm.goal(
-            "float32 filter throughput (best batch, all devices)",
-            peak / 1e6,
-            GOAL_RATE / 1e6,
-            " M steps/s",
-            f"at B = {peak_row['batch']}",
-        )
-    ]
-    for dtype in ("float32", "float64"):
-        rs = results[dtype]["rows"]
-        worst = min(rs, key=lambda r: r["ratio_jax_1_numpy"])
-        fails = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] < GOAL_RATIO]
-        where = f"(min over B, at B = {worst['batch']}; one core each)"
-        if fails:
-            where += f"; below 5x at B = {fails}"
+    def best(r):
+        return max(r["rate_jax_1"], r["rate_jax_n"] or 0.0)
+
+    goals = []
+    for mode in MODES:
+        f32 = results["float32", mode]["rows"]
+        top = max(f32, key=best)
         goals.append(
             cm.goal(
-                f"{dtype} JAX / NumPy at equal batch",
-                worst["ratio_jax_1_numpy"],
-                GOAL_RATIO,
-                "x",
-                where,
+                f"float32 filter throughput (best batch, all devices; XLA {mode})",
+                best(top) / 1e6,
+                GOAL_RATE / 1e6,
+                " M steps/s",
+                f"at B = {top['batch']}",
             )
         )
+    for mode in MODES:
+        for dtype in ("float32", "float64"):
+            rs = results[dtype, mode]["rows"]
+            worst = min(rs, key=lambda r: r["ratio_jax_1_numpy"])
+            fails = [r["batch"] for r in rs if r["ratio_jax_1_numpy"] < GOAL_RATIO]
+            where = f"(min over B, at B = {worst['batch']}; one core each)"
+            if fails:
+                where += f"; below 5x at B = {fails}"
+            goals.append(
+                cm.goal(
+                    f"{dtype} JAX / NumPy at equal batch (XLA {mode})",
+                    worst["ratio_jax_1_numpy"],
+                    GOAL_RATIO,
+                    "x",
+                    where,
+                )
+            )
     all_equal = all(r["equal"] for r in rows)
 
     headers = [
+        "XLA",
         "dtype",
         "batch",
         "samples",
@@ -276,6 +298,7 @@ def main(argv=None) -> int:
         headers,
         [
             [
+                r["xla"],
                 r["dtype"],
                 r["batch"],
                 r["n_samples"],
@@ -293,15 +316,29 @@ def main(argv=None) -> int:
     )
     prof_lines = []
     for dtype in ("float32", "float64"):
-        p = results[dtype]["profile"]
+        p = results[dtype, "default"]["profile"]
         unroll = ", ".join(
             f"unroll={k}: {v / 1e6:.0f} M/s" for k, v in p["unroll_rate_at_best_batch"].items()
         )
         prof_lines.append(
-            f"- {dtype}: one scan iteration at B = 1 costs {cm.fmt(p['scan_iteration_ns_B1'])} ns; "
-            f"{p.get('fusions_per_iteration_B1')} fusion kernels and "
-            f"{p.get('copies_per_iteration_B1')} buffer copies per iteration; best single-device "
-            f"batch {p['best_batch_1_device']}: {unroll}"
+            f"- {dtype}, default XLA: one scan iteration at B = 1 costs "
+            f"{cm.fmt(p['scan_iteration_ns_B1'])} ns; {p.get('fusions_per_iteration_B1')} fusion "
+            f"kernels and {p.get('copies_per_iteration_B1')} buffer copies per iteration; best "
+            f"single-device batch {p['best_batch_1_device']}: {unroll}"
+        )
+    for dtype in ("float32", "float64"):
+        per_iter = {
+            mode: {
+                r["batch"]: 1e9 * r["batch"] / r["rate_jax_1"] for r in results[dtype, mode]["rows"]
+            }
+            for mode in MODES
+        }
+        prof_lines.append(
+            f"- {dtype}, ns per scan iteration (1 device), default vs fused-loop: "
+            + ", ".join(
+                f"B={b}: {per_iter['default'][b]:.0f} vs {per_iter['fused-loop'][b]:.0f}"
+                for b in per_iter["default"]
+            )
         )
     md = "\n".join(
         [
@@ -316,7 +353,8 @@ def main(argv=None) -> int:
             f"JAX: `vmap` of `jaxftc.adaptive_filter.run` over the streams; {ndev} dev: the batch "
             "sharded over the devices with `shard_map`. NumPy: "
             "`baselines.numpy_filter_run`, vectorised over the batch, one core. Python: per-sample "
-            "loop on floats (float64), B = 1.",
+            "loop on floats (float64), B = 1. XLA `default`: no flags; `fused-loop`: "
+            f"`XLA_FLAGS={cm.FUSED_LOOP_FLAG}` (the scan compiled into one kernel).",
             "",
             f"Estimates equal to NumPy's (and the Python loop's, 1e-12) within tolerance "
             f"{TOLERANCE}: {'yes' if all_equal else 'NO'}.",
@@ -331,30 +369,39 @@ def main(argv=None) -> int:
         ]
     )
     plt = cm.figure()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for dtype, style in (("float32", "-"), ("float64", "--")):
-        rs = results[dtype]["rows"]
-        bs = [r["batch"] for r in rs]
-        ax.plot(bs, [r["rate_jax_1"] for r in rs], "o" + style, c="C0", label=f"JAX 1 dev {dtype}")
-        sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
-        if sh:
-            ax.plot(*zip(*sh, strict=True), "s" + style, c="C2", label=f"JAX {ndev} dev {dtype}")
-        ax.plot(bs, [r["rate_numpy"] for r in rs], "^" + style, c="C1", label=f"NumPy {dtype}")
+    fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    for ax, dtype in zip(axs, ("float32", "float64"), strict=True):
+        for mode, style in (("default", "-"), ("fused-loop", "--")):
+            rs = results[dtype, mode]["rows"]
+            bs = [r["batch"] for r in rs]
+            ax.plot(
+                bs, [r["rate_jax_1"] for r in rs], "o" + style, c="C0", label=f"JAX 1 dev, {mode}"
+            )
+            sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
+            if sh:
+                ax.plot(
+                    *zip(*sh, strict=True), "s" + style, c="C2", label=f"JAX {ndev} dev, {mode}"
+                )
+        rs = results[dtype, "default"]["rows"]
+        ax.plot(
+            [r["batch"] for r in rs], [r["rate_numpy"] for r in rs], "^-", c="C1", label="NumPy"
+        )
         py = [(r["batch"], r["rate_python"]) for r in rs if r["rate_python"]]
         if py:
-            ax.plot(*zip(*py, strict=True), "kx", ms=9, label="pure Python (float64)")
-    ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label="goal 100 M/s (float32)")
-    ax.set(xscale="log", yscale="log", xlabel="batch (streams)", ylabel="filter-steps/s")
-    ax.set_title("NLGA adaptive filter throughput")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+            ax.plot(*zip(*py, strict=True), "kx", ms=9, label="pure Python")
+        if dtype == "float32":
+            ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label="goal 100 M/s")
+        ax.set(xscale="log", yscale="log", xlabel="batch (streams)", title=f"filter, {dtype}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    axs[0].set_ylabel("filter-steps/s")
     payload = dict(
         benchmark="filter_throughput",
         quick=args.quick,
         repeats=repeats,
         provenance=prov,
         rows=rows,
-        profile={k: v["profile"] for k, v in results.items()},
+        profile={f"{d}/{m}": v["profile"] for (d, m), v in results.items()},
         goals=goals,
         estimates_equal=all_equal,
         wall_s=time.perf_counter() - t0,

@@ -5,7 +5,8 @@ and without rematerialisation.
 
 1. Horizon: ``vmap(rollout_metrics)`` at a fixed batch, horizon doubled from 500 steps; time per
    call and the compiled executable's temporary memory (``memory_analysis()``).
-2. Batch: the same at a fixed horizon, batch from 1 to 4096.
+2. Batch: the same at a fixed horizon, batch from 1 to 4096, with the default XLA flags and
+   with the scan compiled into one kernel (``_common.FUSED_LOOP_FLAG``).
    For both, the log-log slope of cost against size is fitted (1 = linear) over the upper half
    of the sizes and locally between neighbours, so that the table says where it is not linear.
 3. Gradient memory: ``jax.grad`` of the mean friction-estimate RMSE with respect to
@@ -156,7 +157,11 @@ def main(argv=None) -> int:
     args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
     if args.worker:
         spec = json.loads(args.worker)
-        print(json.dumps(grad_worker(spec["n"], spec["batch"], spec["remat"])))
+        if spec.get("sweep"):
+            out = sweep(spec["sweep"], spec["sizes"], spec["fixed"], spec["repeats"])
+        else:
+            out = grad_worker(spec["n"], spec["batch"], spec["remat"])
+        print(json.dumps(out))
         return 0
     import jax  # noqa: F401  (one device, x64 off: float32)
 
@@ -175,6 +180,13 @@ def main(argv=None) -> int:
     bt = sweep("batch", batch_sizes, n_fixed, repeats)
     hz_slope = slopes(horizons, [r["seconds"] for r in hz])
     bt_slope = slopes(batch_sizes, [r["seconds"] for r in bt])
+    cm.log("== batch sweep with the scan compiled into one kernel (fused-loop)")
+    bt_fused = cm.run_worker(
+        Path(__file__),
+        dict(sweep="batch", sizes=batch_sizes, fixed=n_fixed, repeats=repeats),
+        cm.xla_env("fused-loop", 1),
+    )
+    bt_fused_slope = slopes(batch_sizes, [r["seconds"] for r in bt_fused])
     mem_slope = slopes(horizons, [max(r["temp_bytes"], 1) for r in hz])
     per_step_fwd = (hz[-1]["temp_bytes"] - hz[0]["temp_bytes"]) / (
         (horizons[-1] - horizons[0]) * b_fixed
@@ -278,6 +290,14 @@ def main(argv=None) -> int:
             f"half; not linear at: {', '.join(nonlinear(batch_sizes, bt_slope)) or 'nowhere'} "
             "(below a few hundred runs a step costs a fixed per-iteration overhead, so cost "
             "grows slower than the batch).",
+            f"- Batch, scan compiled into one kernel (`XLA_FLAGS={cm.FUSED_LOOP_FLAG}`): slope "
+            f"{bt_fused_slope['upper_half']:.2f}; not linear at: "
+            f"{', '.join(nonlinear(batch_sizes, bt_fused_slope)) or 'nowhere'}; ns/run-step "
+            + ", ".join(
+                f"B={r['batch']}: {r['ns_per_run_step']:.0f} (default {d['ns_per_run_step']:.0f})"
+                for r, d in zip(bt_fused, bt, strict=True)
+            )
+            + ".",
             f"- Forward temporary memory against horizon: slope {mem_slope['upper_half']:.2f}"
             + (
                 " (grows with the horizon: `rollout_metrics` holds per-step arrays of the "
@@ -313,6 +333,7 @@ def main(argv=None) -> int:
         "k:",
         label="linear",
     )
+    axs[1].loglog(batch_sizes, [r["seconds"] for r in bt_fused], "s--", label="time, fused-loop")
     axs[1].set(xlabel="batch", ylabel="s per call", title="cost vs batch")
     for k, lab in (("plain", "grad"), ("remat", "grad, remat")):
         axs[2].loglog(
@@ -336,7 +357,14 @@ def main(argv=None) -> int:
         provenance=prov,
         horizon=hz,
         batch=bt,
-        slopes=dict(horizon=hz_slope, batch=bt_slope, forward_memory=mem_slope, grad=gslope),
+        batch_fused_loop=bt_fused,
+        slopes=dict(
+            horizon=hz_slope,
+            batch=bt_slope,
+            batch_fused_loop=bt_fused_slope,
+            forward_memory=mem_slope,
+            grad=gslope,
+        ),
         forward_bytes_per_run_step=per_step_fwd,
         gradient=grads,
         gradient_bytes_per_run_step=per_step,
