@@ -99,6 +99,7 @@ def test_end_to_end_tiny_run(tmp_path, capsys):
     assert report["scenario"]["simulation"]["divergence_angle"] == 1.0  # Monte Carlo's limit
     # the tuned scenario: what `jaxftc simulate --config` and `montecarlo --config` read
     scenario, _ = load(out / "tuned.toml")
+    assert load(out / "tuned.toml", (), ("montecarlo",))[0] == scenario  # as montecarlo reads it
     assert scenario.filter.forgetting_factor == report["tuned"]["filter.forgetting_factor"]
     assert scenario.filter.bandwidth == report["tuned"]["filter.bandwidth"]
     assert scenario.friction.smoothing == 0.0 and scenario.simulation.duration == 2.0
