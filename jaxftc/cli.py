@@ -22,6 +22,9 @@ from pathlib import Path
 from .scenario import ScenarioError
 
 EXIT_USAGE = 2
+TOOL_SECTIONS = ("montecarlo", "tuning")
+"""Sections of a scenario TOML owned by the tools built on jaxftc: ``simulate`` and
+``reproduce`` accept and ignore them, so one file serves every command."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -83,7 +86,7 @@ def _cmd_scenario(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    scenario, _ = load_scenario_args(args)
+    scenario, _ = load_scenario_args(args, TOOL_SECTIONS)
     out = Path(args.out)
     enable_dtype(scenario.simulation.dtype)
 

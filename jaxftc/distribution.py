@@ -465,3 +465,46 @@ __all__ = [
     "friction_scale",
     "sample",
 ]
+
+
+RUN_SETTINGS = {
+    "duration": ("simulation.duration", 20.0, False, False),
+    "switch_on": ("compensator.switch_on", 0.0, True, False),
+    "divergence_angle": ("simulation.divergence_angle", 1.0, False, True),
+    "divergence_position": ("simulation.divergence_position", 5.0, False, True),
+}
+"""Keys of ``[montecarlo]`` that say what a Monte Carlo run *is* (every tool sampling the
+distribution applies them the same way): key -> (scenario field, default, zero allowed, inf
+allowed). Defaults (issue 3): 20 s, compensation from t = 0, diverged past 1 rad or 5 m."""
+
+SETTINGS = ("runs", "chunk_size", "seed", *RUN_SETTINGS, "envelope_runs", "envelope_samples")
+"""Keys of ``[montecarlo]`` that are settings, not parameter distributions (the Monte Carlo
+tool's own are ``runs``, ``chunk_size``, ``seed`` and ``envelope_*``)."""
+
+
+def monte_carlo_scenario(scenario, table: Mapping[str, Any] | None):
+    """The scenario of a Monte Carlo run and the distribution, from a raw ``[montecarlo]`` table.
+
+    Applies :data:`RUN_SETTINGS` to ``scenario`` and parses every other key but
+    :data:`SETTINGS` as a parameter distribution.
+
+    Returns:
+        ``(scenario, distribution)``.
+
+    Raises:
+        ScenarioError: one line naming ``montecarlo.<key>``, the value and the rule.
+    """
+    table = dict(table or {})
+    overrides = {}
+    for key, (field, default, zero, inf) in RUN_SETTINGS.items():
+        value = table.get(key, default)
+        rule = (">= 0" if zero else "> 0") + (" (inf allowed)" if inf else "")
+        ok = _is_number(value)
+        if ok:
+            value = float(value)
+            ok = not math.isnan(value) and (inf or math.isfinite(value))
+            ok = ok and (value >= 0 if zero else value > 0)
+        if not ok:
+            raise ScenarioError(f"montecarlo.{key} = {value!r}: must be a number {rule}")
+        overrides[field] = value
+    return scenario.with_overrides(overrides), Distribution.from_table(table, ignore=SETTINGS)

@@ -186,9 +186,9 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
 
 
 def main(args) -> int:
-    from .cli import enable_dtype, load_scenario_args
+    from .cli import TOOL_SECTIONS, enable_dtype, load_scenario_args
 
-    scenario, _ = load_scenario_args(args)
+    scenario, _ = load_scenario_args(args, TOOL_SECTIONS)
     if args.seeds < 2:
         from .scenario import ScenarioError
 

@@ -273,7 +273,7 @@ class Scenario:
                 if value is None:
                     lines.append(f"# {sf.name} = ...{note}")
                 else:
-                    lines.append(f"{sf.name} = {_toml_value(value)}{note}")
+                    lines.append(f"{sf.name} = {toml_value(value)}{note}")
             lines.append("")
         return "\n".join(lines)
 
@@ -300,7 +300,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def _toml_value(value: Any) -> str:
+def toml_value(value: Any) -> str:
+    """``value`` (bool, int, float incl. inf, str, list) written as a TOML value."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
@@ -312,7 +313,7 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} as TOML")
 
 

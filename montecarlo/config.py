@@ -24,7 +24,6 @@ the end).
 
 from __future__ import annotations
 
-import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -32,19 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from jaxftc import Scenario, ScenarioError
-from jaxftc.distribution import Distribution
-
-SETTINGS = (
-    "runs",
-    "chunk_size",
-    "seed",
-    "duration",
-    "switch_on",
-    "divergence_angle",
-    "divergence_position",
-    "envelope_runs",
-    "envelope_samples",
-)
+from jaxftc.distribution import SETTINGS, Distribution, monte_carlo_scenario
+from jaxftc.scenario import toml_value as _toml_value
 
 
 @dataclass(frozen=True)
@@ -106,19 +94,6 @@ def _int(table: Mapping[str, Any], key: str, default: int, low: int) -> int:
     return int(value)
 
 
-def _float(table, key, default, *, positive=True, allow_inf=False) -> float:
-    value = table.get(key, default)
-    rule = ("> 0" if positive else ">= 0") + (" (inf allowed)" if allow_inf else "")
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if ok:
-        value = float(value)
-        ok = not math.isnan(value) and (allow_inf or math.isfinite(value))
-        ok = ok and (value > 0 if positive else value >= 0)
-    if not ok:
-        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be a number {rule}")
-    return value
-
-
 def from_tables(
     scenario: Scenario,
     table: Mapping[str, Any] | None,
@@ -144,17 +119,11 @@ def from_tables(
     root_seed = _int(table, "seed", scenario.simulation.seed, 0)
     env_runs = _int(table, "envelope_runs", 256, 0)
     env_samples = _int(table, "envelope_samples", 200, 2)
-    overrides = {
-        "simulation.duration": _float(table, "duration", 20.0),
-        "compensator.switch_on": _float(table, "switch_on", 0.0, positive=False),
-        "simulation.divergence_angle": _float(table, "divergence_angle", 1.0, allow_inf=True),
-        "simulation.divergence_position": _float(table, "divergence_position", 5.0, allow_inf=True),
-        "simulation.seed": root_seed,
-    }
+    scenario, distribution = monte_carlo_scenario(scenario, table)
+    overrides = {"simulation.seed": root_seed}
     if dtype is not None:
         overrides["simulation.dtype"] = dtype
     scenario = scenario.with_overrides(overrides)
-    distribution = Distribution.from_table(table, ignore=SETTINGS)
     return MonteCarloConfig(scenario, distribution, n, chunk, root_seed, env_runs, env_samples)
 
 
@@ -168,16 +137,6 @@ def from_toml_file(path: str | Path) -> MonteCarloConfig:
 def same(a: MonteCarloConfig, b: MonteCarloConfig) -> bool:
     """Whether two configurations are the same Monte Carlo (every setting and distribution)."""
     return a.to_dict() == b.to_dict()
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
-    if isinstance(value, (int, str)):
-        return repr(value) if isinstance(value, int) else '"' + value + '"'
-    raise TypeError(f"cannot write {value!r} as TOML")
 
 
 __all__ = ["SETTINGS", "MonteCarloConfig", "from_tables", "from_toml_file", "same"]

@@ -23,10 +23,10 @@ def test_scenario_command_prints_loadable_defaults(capsys):
 
 def test_simulate_writes_trajectory_summary_and_plot(tmp_path, capsys):
     out = tmp_path / "sim"
-    assert (
-        cli.main(["simulate", *SHORT, "--set", "simulation.seed=4", "--out", str(out), "--json"])
-        == 0
-    )
+    config = tmp_path / "all.toml"  # one file for every command: tool sections are ignored
+    config.write_text("[simulation]\nseed = 4\n[montecarlo]\nruns = 3\n[tuning]\nsteps = 2\n")
+    argv = ["simulate", "--config", str(config), *SHORT, "--out", str(out), "--json"]
+    assert cli.main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["seed"] == 4
     assert summary["scenario"]["simulation"]["duration"] == 1.0
