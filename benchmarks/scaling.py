@@ -12,9 +12,9 @@ and without rematerialisation.
 3. Gradient memory: ``jax.grad`` of the mean friction-estimate RMSE with respect to
    ``loop.params.filter.forgetting_factor`` (friction smoothing 1e-3 m/s, so the gradient is
    meaningful), with ``rollout_metrics(..., remat=False)`` and ``remat=True``, against the
-   horizon: ``memory_analysis()`` temporaries of the compiled gradient and the peak resident set
-   of a fresh process that compiles and runs it (minus that of a process that only builds the
-   loop and runs the forward pass). The two gradients are checked equal.
+   horizon: ``memory_analysis()`` temporaries of the compiled gradient, and the growth of the
+   peak resident set while a fresh process runs it (after compilation), next to the same for the
+   forward pass. The two gradients are checked equal.
 
 float32, one XLA CPU device. Writes ``scaling.{md,json,png}`` under ``--out``.
 """
@@ -79,8 +79,32 @@ def _memory(compiled) -> dict:
     )
 
 
+def _status_kb(field: str) -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> int:
+    """Reset the peak resident set (Linux ``clear_refs``) and return the current one, bytes;
+    so that the peak read after a call is the call's own (not the compiler's)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+    kb = _status_kb("VmRSS")
+    return -1 if kb is None else kb * 1024
+
+
 def _peak_rss_bytes() -> int:
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    kb = _status_kb("VmHWM")
+    if kb is None:
+        kb = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    return kb * 1024
 
 
 def slopes(sizes, costs) -> dict:
@@ -137,20 +161,18 @@ def grad_worker(n: int, batch: int, remat: bool | None) -> dict:
     beta = loop.params.filter.forgetting_factor
     if remat is None:
         f, comp = cm.compile_jax(_forward, loop, keys)
+        rss0 = _reset_peak_rss()
         t0 = time.perf_counter()
         cm.block(f(loop, keys))
-        return dict(rss=_peak_rss_bytes(), seconds=time.perf_counter() - t0, compile_s=comp)
+        sec = time.perf_counter() - t0
+        return dict(rss=_peak_rss_bytes() - rss0, seconds=sec, compile_s=comp, **_memory(f))
     g = jax.grad(_loss)
     f, comp = cm.compile_jax(partial(g, remat=remat), beta, loop, keys)
+    rss0 = _reset_peak_rss()
     t0 = time.perf_counter()
     val = float(cm.block(f(beta, loop, keys)))
-    return dict(
-        rss=_peak_rss_bytes(),
-        seconds=time.perf_counter() - t0,
-        compile_s=comp,
-        grad=val,
-        **_memory(f),
-    )
+    sec = time.perf_counter() - t0
+    return dict(rss=_peak_rss_bytes() - rss0, seconds=sec, compile_s=comp, grad=val, **_memory(f))
 
 
 def main(argv=None) -> int:
@@ -195,12 +217,10 @@ def main(argv=None) -> int:
     grads = []
     for n in grad_horizons:
         base = cm.run_worker(Path(__file__), dict(n=n, batch=grad_batch, remat=None), env)
-        row = dict(n_steps=n, batch=grad_batch, forward_rss=base["rss"])
+        row = dict(n_steps=n, batch=grad_batch, forward=base)
         for remat in (False, True):
             r = cm.run_worker(Path(__file__), dict(n=n, batch=grad_batch, remat=remat), env)
-            key = "remat" if remat else "plain"
-            row[key] = r
-            row[f"{key}_rss_above_forward"] = r["rss"] - base["rss"]
+            row["remat" if remat else "plain"] = r
         row["grads_equal"] = bool(
             abs(row["plain"]["grad"] - row["remat"]["grad"])
             <= 1e-4 * (1.0 + abs(row["plain"]["grad"]))
@@ -208,9 +228,9 @@ def main(argv=None) -> int:
         grads.append(row)
         cm.log(
             f"[grad] n={n}: temp plain {row['plain']['temp_bytes'] / 1e6:.1f} MB, remat "
-            f"{row['remat']['temp_bytes'] / 1e6:.1f} MB; RSS above forward plain "
-            f"{row['plain_rss_above_forward'] / 1e6:.0f} MB, remat "
-            f"{row['remat_rss_above_forward'] / 1e6:.0f} MB; grad {row['plain']['grad']:.6g} "
+            f"{row['remat']['temp_bytes'] / 1e6:.1f} MB; peak RSS growth plain "
+            f"{row['plain']['rss'] / 1e6:.0f} MB, remat {row['remat']['rss'] / 1e6:.0f} MB, "
+            f"forward {row['forward']['rss'] / 1e6:.0f} MB; grad {row['plain']['grad']:.6g} "
             f"/ {row['remat']['grad']:.6g}"
         )
     gslope = {
@@ -249,10 +269,12 @@ def main(argv=None) -> int:
         [
             "steps/run",
             "batch",
+            "fwd temp (MB)",
             "grad temp (MB)",
             "grad+remat temp (MB)",
-            "grad RSS above fwd (MB)",
-            "grad+remat RSS above fwd (MB)",
+            "fwd peak RSS growth (MB)",
+            "grad peak RSS growth (MB)",
+            "grad+remat peak RSS growth (MB)",
             "grad time (s)",
             "grad+remat time (s)",
             "grads equal",
@@ -261,10 +283,12 @@ def main(argv=None) -> int:
             [
                 r["n_steps"],
                 r["batch"],
+                r["forward"]["temp_bytes"] / 1e6,
                 r["plain"]["temp_bytes"] / 1e6,
                 r["remat"]["temp_bytes"] / 1e6,
-                r["plain_rss_above_forward"] / 1e6,
-                r["remat_rss_above_forward"] / 1e6,
+                r["forward"]["rss"] / 1e6,
+                r["plain"]["rss"] / 1e6,
+                r["remat"]["rss"] / 1e6,
                 r["plain"]["seconds"],
                 r["remat"]["seconds"],
                 "yes" if r["grads_equal"] else "NO",
@@ -315,8 +339,8 @@ def main(argv=None) -> int:
             f"without remat ({per_step['plain']:.0f} B per run-step) and "
             f"{gslope['remat']['upper_half']:.2f} with remat ({per_step['remat']:.0f} B per "
             "run-step): rematerialisation keeps the carry per step instead of every "
-            "intermediate. The resident-set column also holds the compiler's own memory, so "
-            "it only tracks the temporaries once they dominate (long horizons).",
+            "intermediate. Peak RSS growth: the rise of the process's peak resident set during "
+            "the call, after compilation (Linux `clear_refs`); it tracks the temporaries.",
         ]
     )
     plt = cm.figure()
@@ -341,11 +365,13 @@ def main(argv=None) -> int:
         )
         axs[2].loglog(
             grad_horizons,
-            [max(r[f"{k}_rss_above_forward"], 1) for r in grads],
+            [max(r[k]["rss"], 1) for r in grads],
             "s--",
-            label=f"{lab}: RSS above forward",
+            label=f"{lab}: peak RSS growth",
         )
-    axs[2].loglog(horizons, [r["temp_bytes"] for r in hz], "^-", label=f"forward temp, B={b_fixed}")
+    axs[2].loglog(
+        grad_horizons, [r["forward"]["temp_bytes"] for r in grads], "^-", label="forward: temp"
+    )
     axs[2].set(xlabel="steps per run", ylabel="bytes", title="memory vs horizon")
     for ax in axs:
         ax.grid(True, which="both", alpha=0.3)
