@@ -62,11 +62,12 @@ class LoopConfig:
     reference: str
     n_steps: int
     substeps: int
-    noise_stream: str = "block"
-    """How the key becomes noise: ``"block"`` draws the whole ``(n_steps, 4)`` noise and
-    ``(n_steps,)`` torque arrays up front; ``"per_step"`` draws sample ``k``'s five values from
-    ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, about 20 % faster on CPU,
-    and the noise at sample ``k`` does not depend on the horizon). Both are white Gaussian
+    noise_stream: str = "per_step"
+    """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s five values
+    from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
+    :func:`rollout_metrics` does not grow with the horizon; about 20 % faster on CPU; and the
+    noise at sample ``k`` does not depend on the horizon); ``"block"`` draws the whole
+    ``(n_steps, 4)`` noise and ``(n_steps,)`` torque arrays up front. Both are white Gaussian
     with the configured std, drawn in float32 for every dtype; they are different realisations.
     """
 
@@ -389,8 +390,11 @@ def rollout(
 
 
 def rollout_metrics(loop: ClosedLoop, key: Array, remat: bool = False) -> Metrics:
-    """:func:`rollout` without storing the trajectory: memory independent of the horizon
-    (in the forward pass; pass ``remat=True`` to bound it under ``jax.grad`` too)."""
+    """:func:`rollout` without storing the trajectory.
+
+    With the default per-step noise the forward pass needs memory independent of the horizon.
+    Under ``jax.grad`` the scan keeps one carry per step (linear in the horizon);
+    ``remat=True`` makes that carry all it keeps (about 6x less than without)."""
     return _simulate(loop, key, record=False, remat=remat)[1]
 
 
