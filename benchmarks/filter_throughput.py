@@ -345,8 +345,8 @@ def main(argv=None) -> int:
             "# Filter throughput (filter-steps/s)",
             "",
             f"Machine: {cm.machine_line(prov)}. Devices: {ndev} XLA CPU devices.",
-            "Shared machine: other work ran at the same time; ratios are medians of interleaved "
-            "rounds.",
+            "Ratios are medians of interleaved rounds (robust to load from other work; the load "
+            "average is in the machine line).",
             "",
             table,
             "",

@@ -301,7 +301,7 @@ def main(argv=None) -> int:
             "# Scaling of the rollout",
             "",
             f"Machine: {cm.machine_line(prov)}. One XLA CPU device, {DTYPE}.",
-            "Shared machine: other work ran at the same time; times are medians.",
+            "Times are medians of repeats (the load average is in the machine line).",
             "",
             "## Cost against horizon and batch",
             "",
