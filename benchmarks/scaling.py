@@ -324,11 +324,15 @@ def main(argv=None) -> int:
             + ".",
             f"- Forward temporary memory against horizon: slope {mem_slope['upper_half']:.2f}"
             + (
-                " (grows with the horizon: `rollout_metrics` holds per-step arrays of the "
-                "whole run, e.g. the noise and disturbance drawn before the scan, "
-                f"{per_step_fwd:.0f} B per run-step)."
-                if mem_slope["upper_half"] > 0.5
-                else " (independent of the horizon)."
+                f" ({per_step_fwd:.1f} B per run-step: the scan's per-step inputs, the sample "
+                "times and indices; the noise is drawn inside the scan)."
+                if mem_slope["upper_half"] > 0.5 and per_step_fwd < 16
+                else (
+                    f" (grows with the horizon, {per_step_fwd:.0f} B per run-step: "
+                    "`rollout_metrics` holds per-step arrays of the whole run)."
+                    if mem_slope["upper_half"] > 0.5
+                    else " (independent of the horizon)."
+                )
             ),
             "",
             "## Gradient memory (d mean friction-estimate RMSE / d forgetting factor)",
