@@ -77,3 +77,17 @@ def test_disturbance_cannot_change_horizontal_momentum():
         np.testing.assert_allclose(jnp.dot(grad, plant.disturbance_field(x, P)), 0, atol=1e-12)
         xd = plant.vector_field(x, 0.7, 0.2, 3.0, P)
         np.testing.assert_allclose((M + m) * jnp.dot(grad, xd), 0.7 - 0.2, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype, atol", [(np.float64, 8e-15), (np.float32, 2.5e-7)])
+def test_polynomial_sin_cos_matches_numpy(dtype, atol):
+    """The rollout's one-reduction sin/cos against libm, far beyond the angles it meets."""
+    x = np.concatenate([np.linspace(-7.0, 7.0, 20001), np.linspace(-1e3, 1e3, 20001)])
+    x = x.astype(dtype)
+    s, c = plant.sin_cos(jnp.asarray(x))
+    assert s.dtype == dtype
+    ref = x.astype(np.float64)
+    np.testing.assert_allclose(np.asarray(s, np.float64), np.sin(ref), rtol=0, atol=atol)
+    np.testing.assert_allclose(np.asarray(c, np.float64), np.cos(ref), rtol=0, atol=atol)
+    ds = jax.vmap(jax.grad(lambda v: plant.sin_cos(v)[0]))(jnp.asarray(x[:50]))
+    np.testing.assert_allclose(np.asarray(ds, np.float64), np.cos(ref[:50]), rtol=0, atol=atol)
