@@ -42,8 +42,14 @@ class InputAffineSystem:
 
 
 def lie_derivative(h: ScalarMap, v: VectorField, x: Array, params: Any) -> Array:
-    """``L_v h(x) = (dh/dx)(x) v(x)``, by one forward-mode product."""
-    return jax.jvp(lambda z: h(z, params), (x,), (v(x, params),))[1]
+    """``L_v h(x) = (dh/dx)(x) v(x)``, by one forward-mode product.
+
+    ``x`` is an ``(n,)`` array or a tuple of ``n`` scalars (the rollout keeps its state as
+    scalars, contiguous under ``vmap``); the tangent takes the same structure.
+    """
+    field = v(x, params)
+    tangent = tuple(field[j] for j in range(len(x))) if isinstance(x, tuple) else field
+    return jax.jvp(lambda z: h(z, params), (x,), (tangent,))[1]
 
 
 @dataclass(frozen=True)

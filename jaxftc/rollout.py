@@ -239,12 +239,6 @@ def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
     return jnp.stack(v) if stacked else v
 
 
-def _lie_derivative(output, field, x: tuple, params) -> Array:
-    # nlga.lie_derivative on a state given as a tuple of scalars (see _plant_rhs for why).
-    v = field(x, params)
-    return jax.jvp(lambda z: output(z, params), (x,), (tuple(v[j] for j in range(len(x))),))[1]
-
-
 class _Carry(NamedTuple):
     w: tuple  # (x1, x2, x3, x4, z), scalars
     filter: af.FilterState
@@ -278,7 +272,6 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     coeffs = af.discretize(p.filter, p.sample_time)
     model_decay = compensators.model_velocity_decay(p.model_compensator, p.sample_time)
     out = CART_POLE_OUTPUT
-    system = out.system
     zero = jnp.zeros((), dtype)
 
     def step(c: _Carry, inputs):
@@ -304,11 +297,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
         f_comp = jnp.where(on, compensators.select(p.compensator, f_nlga, f_model, f_true), zero)
         u = u_lqr + f_comp
         # M1, M2 of the generic design (paper Eq. 14-15), by forward-mode autodiff.
-        m1 = _lie_derivative(out.output, system.fault_field, xm, p.nominal)
-        m2 = (
-            _lie_derivative(out.output, system.drift, xm, p.nominal)
-            + _lie_derivative(out.output, system.input_field, xm, p.nominal) * u
-        )
+        m1, m2 = out.m1(xm, p.nominal), out.m2(xm, u, p.nominal)
         filt = af.update(c.filter, out.output(xm, p.nominal), m1, m2, coeffs)
         w_next = integrate_plant(cfg, p, c.w, u, d_k)
         # A failed run is frozen where it failed, so one bad run cannot poison a batch.
