@@ -100,6 +100,30 @@ def numpy_filter_run(params, output, m1, m2, sample_time: float):
     return est
 
 
+def python_filter_step(coeffs, state, y: float, a: float, b: float, first: bool):
+    """One sample of the filter on Python floats.
+
+    Args:
+        coeffs: ``(lam, decay, gain, ramp, growth, growth_integral, T, P_max)``.
+        state: ``(m1f, m2f, yf, P, fhat, y_prev, m1_prev, m2_prev)``.
+        y, a, b: this sample's output, ``M1``, ``M2``.
+        first: no previous sample (the low-pass filters stay at rest).
+    """
+    lam, decay, gain, ramp, growth, gi, t, pmax = coeffs
+    m1f, m2f, yf, cov, fhat, y0, a0, b0 = state
+    if not first:
+        m1f = decay * m1f + gain * a0
+        m2f = decay * m2f + gain * b0
+        yf = decay * yf + gain * y0 + ramp * (y - y0)
+    n2 = 1.0 + m1f * m1f
+    eps = (y - m1f * fhat - m2f - lam * yf) / n2
+    z = cov * m1f * m1f / n2 * t
+    phi = 1.0 - 0.5 * z + z * z / 6.0 if z < 1e-4 else -math.expm1(-z) / z
+    fhat = fhat + t * phi * cov * eps * m1f
+    cov = min(cov * growth / (1.0 + m1f * m1f / n2 * cov * gi), pmax)
+    return (m1f, m2f, yf, cov, fhat, y, a, b)
+
+
 def python_filter_run(params, output, m1, m2, sample_time: float) -> list[float]:
     """The filter as a per-sample loop on Python floats (float64), one stream of length n."""
     beta, lam, p0, pmax = (float(np.asarray(v)) for v in params)
@@ -107,25 +131,12 @@ def python_filter_run(params, output, m1, m2, sample_time: float) -> list[float]
     decay = math.exp(-lam * t)
     gain = -math.expm1(-lam * t) / lam
     ramp = 1.0 / lam - gain / (lam * t)
-    growth, growth_integral = math.exp(beta * t), math.expm1(beta * t) / beta
-    m1f = m2f = yf = fhat = 0.0
-    cov = p0
-    last = None
+    coeffs = (lam, decay, gain, ramp, math.exp(beta * t), math.expm1(beta * t) / beta, t, pmax)
+    state = (0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, 0.0)
     est = []
-    for y, a, b in zip(output.tolist(), m1.tolist(), m2.tolist(), strict=True):
-        est.append(-fhat)
-        if last is not None:
-            y0, a0, b0 = last
-            m1f = decay * m1f + gain * a0
-            m2f = decay * m2f + gain * b0
-            yf = decay * yf + gain * y0 + ramp * (y - y0)
-        n2 = 1.0 + m1f * m1f
-        eps = (y - m1f * fhat - m2f - lam * yf) / n2
-        z = cov * m1f * m1f / n2 * t
-        phi = 1.0 - 0.5 * z + z * z / 6.0 if z < 1e-4 else -math.expm1(-z) / z
-        fhat += t * phi * cov * eps * m1f
-        cov = min(cov * growth / (1.0 + m1f * m1f / n2 * cov * growth_integral), pmax)
-        last = (y, a, b)
+    for k, (y, a, b) in enumerate(zip(output.tolist(), m1.tolist(), m2.tolist(), strict=True)):
+        est.append(-state[4])
+        state = python_filter_step(coeffs, state, y, a, b, k == 0)
     return est
 
 
@@ -401,21 +412,8 @@ class _ScalarLoop:
 
     def filter_update(self, fs, xm, u: float, first: bool):
         """``fs = (m1f, m2f, yf, P, fhat, y_prev, m1_prev, m2_prev)``."""
-        lam, decay, gain, ramp, growth, gi, t, pmax = self.f
-        m1f, m2f, yf, cov, fhat, y0, a0, b0 = fs
         y = xm[1] + self.mnLn * xm[3] * math.cos(xm[2]) * self.inv_mn_sum
-        a, b = self.inv_mn_sum, u * self.inv_mn_sum
-        if not first:
-            m1f = decay * m1f + gain * a0
-            m2f = decay * m2f + gain * b0
-            yf = decay * yf + gain * y0 + ramp * (y - y0)
-        n2 = 1.0 + m1f * m1f
-        eps = (y - m1f * fhat - m2f - lam * yf) / n2
-        z = cov * m1f * m1f / n2 * t
-        phi = 1.0 - 0.5 * z + z * z / 6.0 if z < 1e-4 else -math.expm1(-z) / z
-        fhat = fhat + t * phi * cov * eps * m1f
-        cov = min(cov * growth / (1.0 + m1f * m1f / n2 * cov * gi), pmax)
-        return (m1f, m2f, yf, cov, fhat, y, a, b)
+        return python_filter_step(self.f, fs, y, self.inv_mn_sum, u * self.inv_mn_sum, first)
 
 
 def python_control_discrete(c: LoopConstants, noise, torque):
