@@ -2,9 +2,9 @@
 
 - ``none``: no compensation.
 - ``nlga``: the adaptive filter's estimate ``F_hat = -fhat`` (paper Sec. 3).
-- ``model``: paper Eq. 17, ``Fc sign(v_f) + Fv v_f``, on the measured cart velocity low-pass
-  filtered by ``lam/(s + lam)`` (paper Sec. 4); ``Fc, Fv`` may differ from the plant's
-  (a stale model).
+- ``model``: paper Eq. 17, ``Fc sign(v_f) + Fv v_f`` (plus a constant offset force), on the
+  measured sliding velocity low-pass filtered by ``lam/(s + lam)`` (paper Sec. 4); ``Fc, Fv``
+  may differ from the plant's (a stale model).
 - ``oracle``: the true friction force at the sample, an upper bound for comparisons.
 """
 
@@ -25,6 +25,7 @@ class ModelCompensatorParams(NamedTuple):
     viscous: Array  # Fv of the model, N s/m
     bandwidth: Array  # velocity low-pass bandwidth, rad/s
     smoothing: Array  # eps of sign(v) -> tanh(v/eps); 0 = exact
+    offset: Array  # constant offset force, N
 
 
 def model_velocity_decay(p: ModelCompensatorParams, sample_time: Array) -> Array:
@@ -50,7 +51,11 @@ def model_velocity_update(
 
 def model_friction(filtered_velocity: Array, p: ModelCompensatorParams) -> Array:
     """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N."""
-    return p.coulomb * smooth_sign(filtered_velocity, p.smoothing) + p.viscous * filtered_velocity
+    return (
+        p.coulomb * smooth_sign(filtered_velocity, p.smoothing)
+        + p.viscous * filtered_velocity
+        + p.offset
+    )
 
 
 def one_hot(kind: str, dtype=jnp.float32) -> Array:
@@ -59,11 +64,27 @@ def one_hot(kind: str, dtype=jnp.float32) -> Array:
     The selector is a pytree leaf, not static: one compiled rollout serves every compensator,
     and ``vmap`` over stacked selectors runs them side by side (paired comparisons).
     """
-    if kind not in KINDS:
-        raise ValueError(f"compensator {kind!r} is not one of {', '.join(KINDS)}")
+    index(kind)
     return jnp.asarray([k == kind for k in KINDS], dtype)
 
 
-def select(selector: Array, nlga: Array, model: Array, oracle: Array) -> Array:
-    """The compensating force picked by ``selector`` (from :func:`one_hot`)."""
-    return selector[1] * nlga + selector[2] * model + selector[3] * oracle
+def index(kind: str) -> int:
+    """Position of ``kind`` in :data:`KINDS` (and in a selector, and in a batch over KINDS)."""
+    if kind not in KINDS:
+        raise ValueError(f"compensator {kind!r} is not one of {', '.join(KINDS)}")
+    return KINDS.index(kind)
+
+
+def selectors(kinds=KINDS, dtype=jnp.float32) -> Array:
+    """Stacked :func:`one_hot` selectors of ``kinds``, shape ``(len(kinds), len(KINDS))``."""
+    return jnp.stack([one_hot(k, dtype) for k in kinds])
+
+
+def select(selector: Array, estimates: dict[str, Array]) -> Array:
+    """The compensating force picked by ``selector`` (from :func:`one_hot`) among
+    ``estimates`` (kind -> force; a kind left out compensates nothing)."""
+    terms = [selector[index(k)] * f for k, f in estimates.items()]
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total

@@ -16,14 +16,14 @@ from jax import Array
 class Metrics(NamedTuple):
     """Standard metrics of one run (scalars; batched under ``vmap``)."""
 
-    tracking_rmse: Array  # RMS of (cart position - reference) over the window, m
+    tracking_rmse: Array  # RMS of (tracked output - reference) over the window
     tracking_rmse_before: Array  # the same before the switch-on, m
     friction_estimate_rmse: Array  # RMS of (NLGA estimate - true friction) over the window, N
     model_friction_estimate_rmse: Array  # RMS of (model-based estimate - true friction), N
-    max_abs_angle: Array  # max |pole angle| over the window, rad
+    max_abs_excursion: Array  # max |excursion| over the window (plant's; cart-pole: angle)
     control_effort: Array  # RMS of u over the window, N
-    max_abs_angle_run: Array  # max |pole angle| over the whole run, rad
-    diverged: Array  # bool: |angle| or |position| passed the scenario's limits
+    max_abs_excursion_run: Array  # max |excursion| over the whole run
+    diverged: Array  # bool: a state passed the scenario's simulation.state_limit
     nonfinite: Array  # bool: the state became NaN/inf
 
 
@@ -34,9 +34,9 @@ class Accumulator(NamedTuple):
     tracking_sq_before: Array
     estimate_sq: Array
     model_estimate_sq: Array
-    max_abs_angle: Array
+    max_abs_excursion: Array
     control_sq: Array
-    max_abs_angle_run: Array
+    max_abs_excursion_run: Array
 
 
 def accumulator(dtype) -> Accumulator:
@@ -52,12 +52,12 @@ def accumulate(
     tracking_error,
     estimate_error,
     model_estimate_error,
-    angle,
+    excursion,
     control,
 ) -> Accumulator:
     w = in_window.astype(acc.n.dtype)
     b = before.astype(acc.n.dtype)
-    abs_angle = jnp.abs(angle)
+    abs_excursion = jnp.abs(excursion)
     return Accumulator(
         n=acc.n + w,
         tracking_sq=acc.tracking_sq + w * tracking_error**2,
@@ -65,9 +65,9 @@ def accumulate(
         tracking_sq_before=acc.tracking_sq_before + b * tracking_error**2,
         estimate_sq=acc.estimate_sq + w * estimate_error**2,
         model_estimate_sq=acc.model_estimate_sq + w * model_estimate_error**2,
-        max_abs_angle=jnp.maximum(acc.max_abs_angle, jnp.where(in_window, abs_angle, 0.0)),
+        max_abs_excursion=jnp.maximum(acc.max_abs_excursion, jnp.where(in_window, abs_excursion, 0.0)),
         control_sq=acc.control_sq + w * control**2,
-        max_abs_angle_run=jnp.maximum(acc.max_abs_angle_run, abs_angle),
+        max_abs_excursion_run=jnp.maximum(acc.max_abs_excursion_run, abs_excursion),
     )
 
 
@@ -80,9 +80,9 @@ def finalize(acc: Accumulator, diverged: Array, nonfinite: Array) -> Metrics:
         tracking_rmse_before=jnp.sqrt(acc.tracking_sq_before / nb),
         friction_estimate_rmse=jnp.sqrt(acc.estimate_sq / n),
         model_friction_estimate_rmse=jnp.sqrt(acc.model_estimate_sq / n),
-        max_abs_angle=acc.max_abs_angle,
+        max_abs_excursion=acc.max_abs_excursion,
         control_effort=jnp.sqrt(acc.control_sq / n),
-        max_abs_angle_run=acc.max_abs_angle_run,
+        max_abs_excursion_run=acc.max_abs_excursion_run,
         diverged=diverged,
         nonfinite=nonfinite,
     )

@@ -81,6 +81,7 @@ def design(
     params: Any,
     sample_states: Array,
     rtol: float = 1e-6,
+    state_names: tuple[str, ...] | None = None,
 ) -> DecoupledOutput:
     """Derive ``M1``, ``M2`` for ``output`` and check decoupling and detectability.
 
@@ -91,6 +92,7 @@ def design(
         sample_states: states to check the conditions on, shape ``(k, n_x)``.
         rtol: a condition holds when ``|L_{p_d} xbar| <= rtol * |dxbar/dx| |p_d|`` (decoupling)
             and ``|L_l xbar| > rtol * |dxbar/dx| |l|`` (detectability) at every sample.
+        state_names: names of the state variables, for the error message.
 
     Returns:
         The design, with ``m1``/``m2`` ready for use inside ``jit``/``vmap``/``grad``.
@@ -107,50 +109,64 @@ def design(
     gain_f = np.asarray(jax.vmap(lambda x: out.m1(x, params))(xs))
     scale_d = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(pd, axis=-1))
     scale_f = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(lf, axis=-1))
+    names = state_names or tuple(f"x{j + 1}" for j in range(xs.shape[-1]))
+
+    def where(i):
+        values = np.asarray(xs[i]).tolist()
+        return "state " + ", ".join(f"{n} = {v:.4g}" for n, v in zip(names, values, strict=True))
+
     bad = np.flatnonzero(~(np.abs(gain_d) <= rtol * scale_d + 1e-300))
     if bad.size:
         i = int(bad[0])
         raise DesignError(
             f"output is not decoupled from the disturbance: L_pd xbar = {gain_d[i]:.3g} "
-            f"at x = {np.asarray(xs[i]).tolist()} (allowed: |L_pd xbar| <= {rtol:g} x scale)"
+            f"at {where(i)} (allowed: |L_pd xbar| <= {rtol:g} x scale)"
         )
     bad = np.flatnonzero(~(np.abs(gain_f) > rtol * scale_f))
     if bad.size:
         i = int(bad[0])
         raise DesignError(
             f"fault is not detectable in the output: L_l xbar = {gain_f[i]:.3g} "
-            f"at x = {np.asarray(xs[i]).tolist()} (needs L_l xbar != 0)"
+            f"at {where(i)} (needs L_l xbar != 0)"
         )
     return out
 
 
-def cart_pole_system() -> InputAffineSystem:
-    """The cart-pole of :mod:`jaxftc.plant` as an :class:`InputAffineSystem`."""
-    from . import plant
+def system(plant) -> InputAffineSystem:
+    """A :class:`~jaxftc.plants.Plant` as an :class:`InputAffineSystem` (fields as arrays;
+    the fault field is the input field: friction enters where the input does)."""
+    from .plants.base import stack
+
+    def field(method):
+        return lambda x, p: stack(method(x, p))
 
     return InputAffineSystem(
-        plant.drift, plant.input_field, plant.fault_field, plant.disturbance_field
+        field(plant.drift),
+        field(plant.input_field),
+        field(plant.input_field),
+        field(plant.disturbance_field),
     )
 
 
-def cart_pole_design(params: Any, sample_states: Array | None = None) -> DecoupledOutput:
-    """Checked design for the cart-pole with the output of paper Eq. 13.
+def plant_design(plant, params: Any, sample_states: Array | None = None) -> DecoupledOutput:
+    """Checked design for a plant with its decoupled output.
 
     Args:
-        params: nominal :class:`jaxftc.plant.CartPoleParams`.
-        sample_states: states to check on; default 64 states drawn over
-            ``|x1| <= 1, |x2| <= 2, |x3| <= 1.4, |x4| <= 5``.
-    """
-    from . import plant
+        plant: a :class:`~jaxftc.plants.Plant`.
+        params: its nominal parameters (the model the filter uses).
+        sample_states: states to check on; default :meth:`~jaxftc.plants.Plant.sample_states`.
 
+    Raises:
+        DesignError: naming the state where decoupling or detectability fails.
+    """
     if sample_states is None:
-        rng = np.random.default_rng(0)
-        sample_states = rng.uniform(-1, 1, (64, 4)) * np.array([1.0, 2.0, 1.4, 5.0])
-    dtype = jnp.asarray(params.cart_mass).dtype
+        sample_states = plant.sample_states()
+    dtype = jnp.asarray(params[0]).dtype
     return design(
-        cart_pole_system(),
-        plant.horizontal_momentum_velocity,
+        system(plant),
+        plant.decoupled_output,
         params,
         jnp.asarray(sample_states, dtype),
         rtol=float(jnp.finfo(dtype).eps) * 64,
+        state_names=plant.state_names,
     )

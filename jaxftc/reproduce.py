@@ -9,6 +9,7 @@ and, to show they are not an accident of one seed, on a sweep of seeds.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -17,27 +18,37 @@ import numpy as np
 
 from .compensators import KINDS
 
-CLAIMS = {
-    "tracking_order": "tracking RMSE over the compensated window: none > model > nlga "
-    "(paper Figs. 5-6)",
-    "estimate_nlga_below_model": "NLGA friction-estimate RMSE below the model-based "
-    "estimate's, both on the NLGA-compensated run (paper Fig. 4)",
-    "angle_below_0.2": "max abs theta below 0.2 rad in every loop",
-}
+def claims_text(plant) -> dict[str, str]:
+    """The paper's claims (Figs. 4-6) in words, with ``plant``'s excursion and its bound."""
+    out = {
+        "tracking_order": "tracking RMSE over the compensated window: none > model > nlga "
+        "(paper Figs. 5-6)",
+        "estimate_nlga_below_model": "NLGA friction-estimate RMSE below the model-based "
+        "estimate's, both on the NLGA-compensated run (paper Fig. 4)",
+    }
+    if math.isfinite(plant.excursion_bound):
+        out["excursion_below_bound"] = (
+            f"max abs {plant.excursion_name} below {plant.excursion_bound:g} "
+            f"{plant.excursion_unit} in every loop"
+        )
+    return out
 
 
-def _claims(m) -> dict[str, np.ndarray]:
+def _claims(m, plant) -> dict[str, np.ndarray]:
     """Per claim, whether it holds: ``m`` has a leading compensator axis (order of KINDS) and
     maybe a seed axis after it; the result has the seed axis (or none)."""
     i = {k: j for j, k in enumerate(KINDS)}
     tr = np.asarray(m.tracking_rmse)
     nlga = i["nlga"]
-    return {
+    out = {
         "tracking_order": (tr[i["none"]] > tr[i["model"]]) & (tr[i["model"]] > tr[nlga]),
         "estimate_nlga_below_model": np.asarray(m.friction_estimate_rmse[nlga])
         < np.asarray(m.model_friction_estimate_rmse[nlga]),
-        "angle_below_0.2": np.all(np.asarray(m.max_abs_angle_run) < 0.2, axis=0),
     }
+    if math.isfinite(plant.excursion_bound):
+        peak = np.asarray(m.max_abs_excursion_run)
+        out["excursion_below_bound"] = np.all(peak < plant.excursion_bound, axis=0)
+    return out
 
 
 def _table(m) -> list[dict]:
@@ -46,49 +57,55 @@ def _table(m) -> list[dict]:
         rows.append(
             {
                 "compensator": kind,
-                "tracking_rmse_before_m": float(m.tracking_rmse_before[j]),
-                "tracking_rmse_after_m": float(m.tracking_rmse[j]),
-                "nlga_estimate_rmse_N": float(m.friction_estimate_rmse[j]),
-                "model_estimate_rmse_N": float(m.model_friction_estimate_rmse[j]),
-                "max_abs_angle_rad": float(m.max_abs_angle_run[j]),
-                "control_rms_N": float(m.control_effort[j]),
+                "tracking_rmse_before": float(m.tracking_rmse_before[j]),
+                "tracking_rmse_after": float(m.tracking_rmse[j]),
+                "nlga_estimate_rmse": float(m.friction_estimate_rmse[j]),
+                "model_estimate_rmse": float(m.model_friction_estimate_rmse[j]),
+                "max_abs_excursion": float(m.max_abs_excursion_run[j]),
+                "control_rms": float(m.control_effort[j]),
             }
         )
     return rows
 
 
-def _markdown(rows, sweep, n_seeds, window, switch_on, claims, claims_sweep) -> str:
+def _formatter(values):
+    """Fixed-point format with at least 4 decimals and 3 significant digits for the column's
+    largest value (cart-pole: 0.0714; linear axis: 0.0000155)."""
+    top = max((abs(v) for v in values if math.isfinite(v) and v != 0), default=1.0)
+    decimals = max(4, 2 - math.floor(math.log10(top)))
+    return lambda v: f"{v:.{decimals}f}"
+
+
+def _markdown(rows, sweep, n_seeds, window, switch_on, claims, claims_sweep, plant) -> str:
+    y, f, e = plant.output_unit, plant.input_unit, plant.excursion_unit
     out = [
-        f"Compensated window t in [{window[0]:g}, {window[1]:g}) s; 'before' is t < "
-        f"{switch_on:g} s (uncompensated in every loop).",
+        f"{plant.title}. Compensated window t in [{window[0]:g}, {window[1]:g}) s; 'before' is "
+        f"t < {switch_on:g} s (uncompensated in every loop).",
         "",
-        "| compensator | tracking RMSE before [m] | tracking RMSE after [m] | NLGA estimate "
-        "RMSE [N] | model estimate RMSE [N] | max abs theta [rad] | RMS u [N] |",
+        f"| compensator | tracking RMSE before [{y}] | tracking RMSE after [{y}] | NLGA estimate "
+        f"RMSE [{f}] | model estimate RMSE [{f}] | max abs {plant.excursion_name} [{e}] | "
+        f"RMS u [{f}] |",
         "|---|---|---|---|---|---|---|",
     ]
+    columns = [k for k in rows[0] if k != "compensator"]
+    fmt = {k: _formatter([r[k] for r in rows]) for k in columns}
     for r in rows:
-        out.append(
-            f"| {r['compensator']} | {r['tracking_rmse_before_m']:.4f} | "
-            f"{r['tracking_rmse_after_m']:.4f} | {r['nlga_estimate_rmse_N']:.4f} | "
-            f"{r['model_estimate_rmse_N']:.4f} | {r['max_abs_angle_rad']:.4f} | "
-            f"{r['control_rms_N']:.4f} |"
-        )
+        out.append(f"| {r['compensator']} | " + " | ".join(fmt[k](r[k]) for k in columns) + " |")
     out += [
         "",
         f"Over {n_seeds} seeds (mean ± std; same seeds for every compensator):",
         "",
-        "| compensator | tracking RMSE after [m] | NLGA estimate RMSE [N] | model estimate "
-        "RMSE [N] |",
+        f"| compensator | tracking RMSE after [{y}] | NLGA estimate RMSE [{f}] | model estimate "
+        f"RMSE [{f}] |",
         "|---|---|---|---|",
     ]
+    names = ("tracking_rmse", "nlga_estimate_rmse", "model_estimate_rmse")
+    fmt = {k: _formatter([s[f"{k}_mean"] for s in sweep.values()]) for k in names}
     for kind, s in sweep.items():
-        out.append(
-            f"| {kind} | {s['tracking_rmse_mean']:.4f} ± {s['tracking_rmse_std']:.4f} | "
-            f"{s['nlga_estimate_rmse_mean']:.4f} ± {s['nlga_estimate_rmse_std']:.4f} | "
-            f"{s['model_estimate_rmse_mean']:.4f} ± {s['model_estimate_rmse_std']:.4f} |"
-        )
+        cells = [f"{fmt[k](s[f'{k}_mean'])} ± {fmt[k](s[f'{k}_std'])}" for k in names]
+        out.append(f"| {kind} | " + " | ".join(cells) + " |")
     out += ["", "| claim | this seed | seeds of the sweep where it holds |", "|---|---|---|"]
-    for name, text in CLAIMS.items():
+    for name, text in claims_text(plant).items():
         frac = float(np.mean(claims_sweep[name]))
         out.append(
             f"| {text} | {'holds' if claims[name] else 'FAILS'} | "
@@ -97,13 +114,23 @@ def _markdown(rows, sweep, n_seeds, window, switch_on, claims, claims_sweep) -> 
     return "\n".join(out) + "\n"
 
 
+def _zoom_window(switch_on: float, period: float, duration: float) -> tuple[float, float]:
+    """Fig. 6's window: the middle half of the first reference period after the switch-on,
+    moved (and shortened) to fit inside the run."""
+    start, stop = switch_on + 0.25 * period, switch_on + 0.75 * period
+    if stop > duration:
+        width = min(0.5 * period, duration - switch_on if duration > switch_on else duration)
+        stop, start = duration, max(0.0, duration - width)
+    return start, stop
+
+
 def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
     """Run the reproduction and write figures, tables and trajectories to ``out``."""
     import jax
     import jax.numpy as jnp
 
     from . import plots
-    from .cli import provenance
+    from .provenance import record as provenance
     from .provenance import write_json
     from .rollout import build, rollout, rollout_metrics
 
@@ -131,16 +158,35 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
     trajs = {k: jax.tree.map(lambda a, j=j: a[j], traj) for j, k in enumerate(KINDS)}
     on = scenario.compensator.switch_on
     window = scenario.window
-    plots.friction_models(loop.params.friction, out / "fig3_friction_models.png")
-    plots.friction_estimates(trajs["nlga"], out / "fig4_friction_estimates.png")
-    plots.tracking({k: trajs[k] for k in ("none", "nlga", "model")}, on, out / "fig5_tracking.png")
-    zoom = (on + 0.25 * scenario.reference.period, on + 0.75 * scenario.reference.period)
+    plant = scenario.plant_model
+    v_max = 7.5 * float(loop.params.friction.stribeck_velocity)  # the Stribeck dip and beyond
+    plots.friction_models(
+        loop.params.friction,
+        out / "fig3_friction_models.png",
+        v_max=v_max,
+        plant=plant,
+        offset=float(loop.params.friction_offset),
+    )
+    plots.friction_estimates(
+        trajs["nlga"], out / "fig4_friction_estimates.png", switch_on=on, unit=plant.input_unit
+    )
+    plots.tracking(
+        {k: trajs[k] for k in ("none", "nlga", "model")},
+        on,
+        out / "fig5_tracking.png",
+        plant=plant,
+        title=f"Fig. 5: tracking ({scenario.reference.kind} reference)",
+    )
+    zoom = _zoom_window(on, scenario.reference.period, scenario.simulation.duration)
+    if zoom[0] > on + 0.25 * scenario.reference.period or zoom[1] - zoom[0] < 1e-9:
+        say(f"warning: the run is short; Fig. 6 shows t in [{zoom[0]:g}, {zoom[1]:g}] s")
     plots.tracking(
         {k: trajs[k] for k in ("nlga", "model")},
         on,
         out / "fig6_tracking_zoom.png",
         t_range=zoom,
         title=f"Fig. 6: detail, t in [{zoom[0]:g}, {zoom[1]:g}] s",
+        plant=plant,
     )
     np.savez_compressed(
         out / "trajectories.npz",
@@ -161,8 +207,9 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
         }
         for j, kind in enumerate(KINDS)
     }
-    claims, claims_sweep = _claims(metrics), _claims(sweep_m)
-    md = _markdown(rows, sweep, n_seeds, window, on, claims, claims_sweep)
+    claims, claims_sweep = _claims(metrics, plant), _claims(sweep_m, plant)
+    md = _markdown(rows, sweep, n_seeds, window, on, claims, claims_sweep, plant)
+    texts = claims_text(plant)
     (out / "metrics.md").write_text(md)
     result = provenance(
         scenario,
@@ -171,11 +218,11 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
         table=rows,
         claims={
             k: {
-                "text": CLAIMS[k],
+                "text": texts[k],
                 "this_seed": bool(claims[k]),
                 "fraction_of_sweep_seeds": float(np.mean(claims_sweep[k])),
             }
-            for k in CLAIMS
+            for k in texts
         },
         seed_sweep={"seeds": [seed, seed + n_seeds - 1], "per_compensator": sweep},
         wall_s={"four_compensators": t1 - t0, "seed_sweep": t2 - t1},
@@ -186,9 +233,9 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
 
 
 def main(args) -> int:
-    from .cli import TOOL_SECTIONS, enable_dtype, load_scenario_args
+    from .commandline import enable_dtype, load_scenario_args, tool_sections
 
-    scenario, _ = load_scenario_args(args, TOOL_SECTIONS)
+    scenario, _ = load_scenario_args(args, tool_sections())
     if args.seeds < 2:
         from .scenario import ScenarioError
 

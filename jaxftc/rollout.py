@@ -1,17 +1,18 @@
-"""The closed loop of paper Fig. 2 as one pure function: plant + friction + NLGA filter + LQR +
-compensator, sampled-data, rolled out with ``lax.scan``.
+"""The closed loop of paper Fig. 2 as one pure function: plant + friction + NLGA filter + state
+feedback + compensator, sampled-data, rolled out with ``lax.scan``, for any
+:class:`~jaxftc.plants.Plant`.
 
 :func:`build` turns a validated :class:`~jaxftc.scenario.Scenario` into a :class:`ClosedLoop`
 pytree: its leaves are every float of the scenario (plant and nominal parameters, friction,
-filter gains, LQR gain, noise levels, ...) and its static part is what changes shapes or code
-paths (model choices, number of steps, substeps). :func:`rollout` ``(loop, key)`` is pure: it
+filter gains, feedback gain, noise levels, ...) and its static part is what changes shapes or
+code paths (the plant, model choices, number of steps, substeps). :func:`rollout` ``(loop, key)`` is pure: it
 compiles once per static part, ``vmap``s over keys and over any leaf, and is differentiable with
 respect to every leaf (use ``friction.smoothing > 0`` for gradients through the friction).
 
-Timing, per sample ``k`` (``t_k = k T``): measure ``x_k + noise``; ``u_k = -K (x_meas - x_ref)
-+ F_comp`` with the filter's estimate from the samples before ``k``; update the filter with
-``(y_k, M1_k, M2(x_meas, u_k))``; integrate the plant over ``[t_k, t_k + T]`` by RK4 with
-``u_k`` and the pivot torque ``d_k`` held.
+Timing, per sample ``k`` (``t_k = k T``): measure ``x_k + noise``; ``u_k = sat(-K (x_meas -
+x_ref) + F_comp)`` with the filter's estimate from the samples before ``k`` (``sat`` clips to
+``controller.max_input``); update the filter with ``(y_k, M1_k, M2(x_meas, u_k))``; integrate
+the plant over ``[t_k, t_k + T]`` by RK4 with ``u_k`` and the disturbance ``d_k`` held.
 """
 
 from __future__ import annotations
@@ -27,48 +28,52 @@ import numpy as np
 from jax import Array
 
 from . import adaptive_filter as af
-from . import compensators, friction, lqr, nlga, noise, plant, reference
+from . import compensators, friction, lqr, nlga, noise, reference
 from .metrics import Metrics, accumulate, accumulator, finalize
+from .plants import Plant
 from .scenario import Scenario, ScenarioError
 
 
 class LoopParams(NamedTuple):
     """Every float of a closed-loop scenario (the leaves of :class:`ClosedLoop`)."""
 
-    plant: plant.CartPoleParams  # the simulated plant
-    nominal: plant.CartPoleParams  # the model used by the filter
+    plant: tuple  # the simulated plant's Plant.Params
+    nominal: tuple  # the model used by the filter (and the LQR design), Plant.Params
     friction: friction.FrictionParams
+    friction_offset: Array  # constant offset force added to the plant's friction, N
     filter: af.FilterParams
-    gain: Array  # LQR gain K, (4,)
+    gain: Array  # state feedback K, (n,)
+    max_input: Array  # saturation of the applied u (inf: none)
     model_compensator: compensators.ModelCompensatorParams
-    compensator: Array  # one-hot (4,) over compensators.KINDS (none, nlga, model, oracle)
+    compensator: Array  # one-hot over compensators.KINDS
     switch_on: Array  # s
     reference: reference.ReferenceParams
-    noise_std: Array  # (4,)
+    noise_std: Array  # (n,)
     disturbance_std: Array
-    initial_state: Array  # (4,)
+    initial_state: Array  # (n,)
     sample_time: Array  # s
     window_start: Array  # s
     window_stop: Array  # s
-    divergence_angle: Array  # rad
-    divergence_position: Array  # m
+    state_limit: Array  # (n,) |x_j| past which the run is declared diverged
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     """Static part of a closed loop: selects code paths and shapes."""
 
+    plant: Plant
     friction_model: str
     reference: str
     n_steps: int
     substeps: int
+    feedforward: bool = False
     noise_stream: str = "per_step"
-    """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s five values
+    """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s ``n + 1`` values
     from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
     :func:`rollout_metrics` does not grow with the horizon; faster on CPU, see
     :mod:`jaxftc.noise`; and the noise at sample ``k`` does not depend on the horizon);
     ``"block"`` draws the whole
-    ``(n_steps, 4)`` noise and ``(n_steps,)`` torque arrays up front. Both are white Gaussian
+    ``(n_steps, n)`` noise and ``(n_steps,)`` disturbance arrays up front. Both are white Gaussian
     with the configured std, drawn in float32 for every dtype; they are different realisations.
     """
 
@@ -105,32 +110,41 @@ class ClosedLoop:
 class Trajectory(NamedTuple):
     """Sampled trajectory, leading axis = sample ``k`` (``n_steps``)."""
 
-    time: Array  # (n,) s
-    state: Array  # (n, 4) true state at t_k
-    measured_state: Array  # (n, 4)
-    reference: Array  # (n,) cart position reference, m
-    control: Array  # (n,) applied u, N
-    friction: Array  # (n,) true friction force at t_k, N
-    friction_estimate: Array  # (n,) NLGA estimate F_hat used at t_k, N
-    model_friction_estimate: Array  # (n,) model-based estimate at t_k, N
-    compensation: Array  # (n,) force actually added to u_LQR, N
-    disturbance: Array  # (n,) pivot torque over [t_k, t_k+T), N m
-    covariance: Array  # (n,) filter P at t_k
+    time: Array  # (k,) s
+    state: Array  # (k, n) true state at t_k
+    measured_state: Array  # (k, n)
+    output: Array  # (k,) tracked output at t_k
+    reference: Array  # (k,) its reference
+    control: Array  # (k,) applied u, N
+    friction: Array  # (k,) true friction force at t_k, N
+    friction_estimate: Array  # (k,) NLGA estimate F_hat used at t_k, N
+    model_friction_estimate: Array  # (k,) model-based estimate at t_k, N
+    compensation: Array  # (k,) force actually added to the feedback, N
+    disturbance: Array  # (k,) disturbance over [t_k, t_k+T)
+    covariance: Array  # (k,) filter P at t_k
+    excursion: Array  # (k,) the plant's excursion (cart-pole: pole angle)
 
 
-CART_POLE_OUTPUT = nlga.DecoupledOutput(nlga.cart_pole_system(), plant.horizontal_momentum_velocity)
+def decoupled_output(plant: Plant) -> nlga.DecoupledOutput:
+    """The NLGA design of ``plant``'s decoupled output (unchecked; :func:`build` checks it)."""
+    return nlga.DecoupledOutput(nlga.system(plant), plant.decoupled_output)
 
 
 def build(scenario: Scenario, dtype=None) -> ClosedLoop:
     """Resolve a scenario into a :class:`ClosedLoop`.
 
-    Computes the LQR gain with ``control.lqr`` on the ``jax.jacfwd`` linearisation of the
-    nominal model, and checks the NLGA design (decoupling, detectability) on the nominal model.
+    Uses ``controller.gain`` when set, else computes the LQR gain with ``control.lqr`` on the
+    ``jax.jacfwd`` linearisation of the nominal model; checks the NLGA design (decoupling,
+    detectability) on the nominal model.
 
     Args:
         scenario: validated scenario.
         dtype: ``jnp.float32``/``jnp.float64``; default ``scenario.simulation.dtype``.
             float64 needs ``jax.config.update("jax_enable_x64", True)`` first.
+
+    Raises:
+        ScenarioError: float64 without x64.
+        DesignError: the plant's output is not decoupled or the friction is not visible in it.
     """
     dtype = jnp.dtype(dtype or scenario.simulation.dtype)
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
@@ -139,23 +153,28 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
             "(jax.config.update('jax_enable_x64', True)) or dtype float32"
         )
     s = scenario
+    model = s.plant_model
 
     def a(v):
         return jnp.asarray(np.asarray(v, np.float64), dtype)
 
-    def body(b):
-        return plant.CartPoleParams(a(b.cart_mass), a(b.pole_mass), a(b.pole_length), a(b.gravity))
-
-    nominal64 = plant.CartPoleParams(
-        s.nominal.cart_mass, s.nominal.pole_mass, s.nominal.pole_length, s.nominal.gravity
-    )
-    k, _ = lqr.gain(nominal64, s.controller.state_weight, s.controller.input_weight)
-    nlga.cart_pole_design(body(s.nominal))
+    names = model.parameter_names
+    nominal64 = tuple(float(getattr(s.nominal, k)) for k in names)
+    if s.controller.gain is None:
+        k, _ = lqr.gain(model, nominal64, s.controller.state_weight, s.controller.input_weight)
+    else:
+        k = np.asarray(s.controller.gain, np.float64)
+    nominal = model.params(s.nominal, dtype)
+    nlga.plant_design(model, nominal)
     fr, cp = s.friction, s.compensator
     start, stop = s.window
+
+    def follow(value, default):
+        return a(default if value is None else value)
+
     params = LoopParams(
-        plant=body(s.plant),
-        nominal=body(s.nominal),
+        plant=model.params(s.plant, dtype),
+        nominal=nominal,
         friction=friction.FrictionParams(
             a(fr.coulomb),
             a(fr.static),
@@ -165,6 +184,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
             a(fr.lugre_stiffness),
             a(fr.lugre_damping),
         ),
+        friction_offset=a(fr.offset),
         filter=af.FilterParams(
             a(s.filter.forgetting_factor),
             a(s.filter.bandwidth),
@@ -172,11 +192,13 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
             a(s.filter.max_covariance),
         ),
         gain=a(k),
+        max_input=a(s.controller.max_input),
         model_compensator=compensators.ModelCompensatorParams(
-            coulomb=a(fr.coulomb if cp.model_coulomb is None else cp.model_coulomb),
-            viscous=a(fr.viscous if cp.model_viscous is None else cp.model_viscous),
-            bandwidth=a(s.filter.bandwidth if cp.model_bandwidth is None else cp.model_bandwidth),
+            coulomb=follow(cp.model_coulomb, fr.coulomb),
+            viscous=follow(cp.model_viscous, fr.viscous),
+            bandwidth=follow(cp.model_bandwidth, s.filter.bandwidth),
             smoothing=a(fr.smoothing),
+            offset=follow(cp.model_offset, fr.offset),
         ),
         compensator=compensators.one_hot(cp.kind, dtype),
         switch_on=a(cp.switch_on),
@@ -189,20 +211,33 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         sample_time=a(s.simulation.sample_time),
         window_start=a(start),
         window_stop=a(stop),
-        divergence_angle=a(s.simulation.divergence_angle),
-        divergence_position=a(s.simulation.divergence_position),
+        state_limit=a(s.simulation.state_limit),
     )
-    config = LoopConfig(fr.model, s.reference.kind, s.n_steps, s.simulation.substeps)
+    config = LoopConfig(
+        model,
+        fr.model,
+        s.reference.kind,
+        s.n_steps,
+        s.simulation.substeps,
+        feedforward=s.reference.feedforward,
+    )
     return ClosedLoop(config, params)
 
 
+def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:
+    """The friction force on the plant at state ``x`` and friction state ``z`` (with offset)."""
+    v = x[cfg.plant.velocity_index]
+    return friction.friction_force(cfg.friction_model, v, z, p.friction) + p.friction_offset
+
+
 def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> tuple:
-    # The state as a tuple of scalars, not a (5,) vector: under vmap each component is then a
-    # contiguous batch array, and XLA fuses the stages without gathers or concatenations.
-    x, z = w[:4], w[4]
-    f = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
-    dz = friction.friction_state_rate(cfg.friction_model, x[1], z, p.friction)
-    return (*plant.vector_field_components(x, u, f, d, p.plant), dz)
+    # The state as a tuple of scalars, not an (n + 1,) vector: under vmap each component is
+    # then a contiguous batch array, and XLA fuses the stages without gathers or concatenations.
+    n = cfg.plant.n_states
+    x, z = w[:n], w[n]
+    f = plant_friction(cfg, p, x, z)
+    dz = friction.friction_state_rate(cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction)
+    return (*cfg.plant.vector_field(x, u, f, d, p.plant), dz)
 
 
 def rk4_step(rhs, w, h: Array):
@@ -223,10 +258,11 @@ def rk4_step(rhs, w, h: Array):
 def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
     """Plant state and friction state ``w = [x, z]`` after one sample, ``cfg.substeps`` RK4.
 
-    ``w`` is a ``(5,)`` array (returns one) or a tuple of five scalars (returns a tuple).
+    ``w`` is an ``(n + 1,)`` array (returns one) or a tuple of ``n + 1`` scalars (returns a
+    tuple).
     """
     stacked = not isinstance(w, tuple)
-    v = tuple(w[j] for j in range(5)) if stacked else w
+    v = tuple(w[j] for j in range(cfg.plant.n_states + 1)) if stacked else w
     h = p.sample_time / cfg.substeps
 
     def rhs(y):
@@ -241,13 +277,13 @@ def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
 
 
 class _Carry(NamedTuple):
-    w: tuple  # (x1, x2, x3, x4, z), scalars
+    w: tuple  # (x_1, ..., x_n, z), scalars
     filter: af.FilterState
     model_velocity: Array
     acc: object
     diverged: Array
     nonfinite: Array
-    draw: tuple  # per-step noise: sample k's five standard normals (float32), else ()
+    draw: tuple  # per-step noise: sample k's n + 1 standard normals (float32), else ()
     next_key: object  # per-step noise: noise.sample_key(key, k + 1), else ()
 
 
@@ -258,6 +294,8 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             f"every = {every!r}: must be a positive divisor of the number of steps {cfg.n_steps}"
         )
     dtype = p.sample_time.dtype
+    plant = cfg.plant
+    nx = plant.n_states
     n = cfg.n_steps
     times = jnp.arange(n, dtype=dtype) * p.sample_time
     per_step = cfg.noise_stream == "per_step"
@@ -267,46 +305,54 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
         k_noise, k_dist = jax.random.split(key)
         # Drawn in float32 whatever the dtype, so float32 and float64 runs of one key see the
         # same noise and disturbance (the per-run comparison between dtypes is then meaningful).
-        state_noise = jax.random.normal(k_noise, (n, 4), jnp.float32).astype(dtype)
+        state_noise = jax.random.normal(k_noise, (n, nx), jnp.float32).astype(dtype)
         noise_inputs = (
             state_noise * p.noise_std[None, :],
             jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std,
         )
     coeffs = af.discretize(p.filter, p.sample_time)
     model_decay = compensators.model_velocity_decay(p.model_compensator, p.sample_time)
-    out = CART_POLE_OUTPUT
+    out = decoupled_output(plant)
     zero = jnp.zeros((), dtype)
+    vi = plant.velocity_index
 
     def step(c: _Carry, inputs):
         if per_step:
             t, k = inputs
-            # = jax.random.normal(fold_in(key, k), (5,), float32) (jaxftc.noise), pipelined:
-            # sample k's draw was made in step k - 1 and sample k + 2's key is made now. Values
-            # carried by the loop are computed once per step; XLA:CPU would otherwise copy the
-            # hashes into every kernel that reads the measurement (about 3x slower).
+            # = jax.random.normal(fold_in(key, k), (n + 1,), float32) (jaxftc.noise),
+            # pipelined: sample k's draw was made in step k - 1 and sample k + 2's key is made
+            # now. Values carried by the loop are computed once per step; XLA:CPU would
+            # otherwise copy the hashes into every kernel that reads the measurement (about
+            # 3x slower).
             draw = [v.astype(dtype) for v in c.draw]
-            next_draw = noise.sample_normals(c.next_key, 5)
+            next_draw = noise.sample_normals(c.next_key, nx + 1)
             next_key = noise.sample_key(key, k + jnp.uint32(2))
-            noise_k = tuple(draw[j] * p.noise_std[j] for j in range(4))
-            d_k = draw[4] * p.disturbance_std
+            noise_k = tuple(draw[j] * p.noise_std[j] for j in range(nx))
+            d_k = draw[nx] * p.disturbance_std
         else:
             t, noise_k, d_k = inputs
             next_draw = next_key = ()
-        x, z = c.w[:4], c.w[4]
-        xm = tuple(x[j] + noise_k[j] for j in range(4))
-        r = reference.position(cfg.reference, t, p.reference)
-        u_lqr = -(
-            p.gain[0] * (xm[0] - r) + p.gain[1] * xm[1] + p.gain[2] * xm[2] + p.gain[3] * xm[3]
-        )
+        x, z = c.w[:nx], c.w[nx]
+        xm = tuple(x[j] + noise_k[j] for j in range(nx))
+        if cfg.feedforward:
+            r, r_dot = reference.position_and_velocity(cfg.reference, t, p.reference)
+        else:
+            r = reference.position(cfg.reference, t, p.reference)
+            r_dot = jnp.zeros_like(r)
+        x_ref = plant.reference_state(r, r_dot)
+        feedback = p.gain[0] * (xm[0] - x_ref[0])
+        for j in range(1, nx):
+            feedback = feedback + p.gain[j] * (xm[j] - x_ref[j])
         f_nlga = af.friction_estimate(c.filter)
         v_model = compensators.model_velocity_update(
-            c.model_velocity, xm[1], p.model_compensator, p.sample_time, decay=model_decay
+            c.model_velocity, xm[vi], p.model_compensator, p.sample_time, decay=model_decay
         )
         f_model = compensators.model_friction(v_model, p.model_compensator)
-        f_true = friction.friction_force(cfg.friction_model, x[1], z, p.friction)
+        f_true = plant_friction(cfg, p, x, z)
         on = t >= p.switch_on
-        f_comp = jnp.where(on, compensators.select(p.compensator, f_nlga, f_model, f_true), zero)
-        u = u_lqr + f_comp
+        estimates = {"nlga": f_nlga, "model": f_model, "oracle": f_true}
+        f_comp = jnp.where(on, compensators.select(p.compensator, estimates), zero)
+        u = jnp.clip(f_comp - feedback, -p.max_input, p.max_input)
         # M1, M2 of the generic design (paper Eq. 14-15), by forward-mode autodiff.
         m1, m2 = out.m1(xm, p.nominal), out.m2(xm, u, p.nominal)
         filt = af.update(c.filter, out.output(xm, p.nominal), m1, m2, coeffs)
@@ -316,21 +362,21 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
         for wi in w_next[1:]:
             finite = finite & jnp.isfinite(wi)
         nonfinite = c.nonfinite | ~finite
-        diverged = (
-            c.diverged
-            | (jnp.abs(x[2]) > p.divergence_angle)
-            | (jnp.abs(x[0]) > p.divergence_position)
-        )
+        diverged = c.diverged
+        for j in range(nx):
+            diverged = diverged | (jnp.abs(x[j]) > p.state_limit[j])
         failed = nonfinite | diverged
         w_next = tuple(jnp.where(failed, a, b) for a, b in zip(c.w, w_next, strict=True))
+        y_track = plant.tracked_output(x)
+        excursion = plant.excursion(x)
         acc = accumulate(
             c.acc,
             in_window=(t >= p.window_start) & (t < p.window_stop) & ~failed,
             before=(t < p.switch_on) & ~failed,
-            tracking_error=x[0] - r,
+            tracking_error=y_track - r,
             estimate_error=f_nlga - f_true,
             model_estimate_error=f_model - f_true,
-            angle=jnp.where(failed, zero, x[2]),
+            excursion=jnp.where(failed, zero, excursion),
             control=u,
         )
         carry = _Carry(w_next, filt, v_model, acc, diverged, nonfinite, next_draw, next_key)
@@ -340,6 +386,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             t,
             jnp.stack(x),
             jnp.stack(xm),
+            y_track,
             r,
             u,
             f_true,
@@ -348,12 +395,13 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             f_comp,
             d_k,
             c.filter.covariance,
+            excursion,
         )
 
-    w0 = tuple(p.initial_state[j] for j in range(4)) + (zero,)
+    w0 = tuple(p.initial_state[j] for j in range(nx)) + (zero,)
     false = jnp.zeros((), bool)
     if per_step:
-        draw0 = noise.step_normals(key, jnp.uint32(0), 5)
+        draw0 = noise.step_normals(key, jnp.uint32(0), nx + 1)
         key1 = noise.sample_key(key, jnp.uint32(1))
     else:
         draw0 = key1 = ()

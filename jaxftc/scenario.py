@@ -8,6 +8,7 @@ with one line naming the field, the value and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -15,50 +16,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import compensators as _compensators
 from . import friction as _friction
+from . import plants as _plants
+from . import reference as _reference
+from .fields import STATES, ScenarioError, section_from, spec
+from .fields import nonnegative as _nonneg
+from .fields import positive as _pos
+from .fields import spec as _spec
 
-LUGRE_MAX_SPEED = 0.5  # m/s: cart speed up to which the LuGre integration must be stable
+LUGRE_MAX_SPEED = 0.5  # m/s: sliding speed up to which the LuGre integration must be stable
+DEFAULT_PLANT = "cart_pole"
 
-
-class ScenarioError(ValueError):
-    """A configuration value is invalid; the message names the field, the value and the rule."""
-
-
-def _spec(
-    default,
-    kind,
-    *,
-    low=None,
-    high=None,
-    low_open=False,
-    choices=None,
-    length=None,
-    optional=False,
-    allow_inf=False,
-    doc="",
-):
-    return field(
-        default=default,
-        metadata=dict(
-            kind=kind,
-            low=low,
-            high=high,
-            low_open=low_open,
-            choices=choices,
-            length=length,
-            optional=optional,
-            allow_inf=allow_inf,
-            doc=doc,
-        ),
-    )
-
-
-def _pos(default, doc, **kw):
-    return _spec(default, float, low=0.0, low_open=True, doc=doc, **kw)
-
-
-def _nonneg(default, doc, **kw):
-    return _spec(default, float, low=0.0, doc=doc, **kw)
+__all__ = ["DEFAULT_PLANT", "Scenario", "ScenarioError", "default", "load", "spec"]
 
 
 @dataclass(frozen=True)
@@ -68,36 +38,28 @@ class Simulation:
     substeps: int = _spec(1, int, low=1, doc="RK4 steps of the plant per sample")
     seed: int = _spec(0, int, low=0, doc="PRNG seed of noise and disturbance")
     dtype: str = _spec("float64", str, choices=("float32", "float64"), doc="floating-point type")
-    divergence_angle: float = _pos(
-        math.inf,
-        "|pole angle| (rad) past which a run is declared diverged and frozen",
+    state_limit: tuple = _spec(
+        (math.inf,) * 4,
+        tuple,
+        low=0.0,
+        low_open=True,
+        length=STATES,
         allow_inf=True,
+        doc="|state| past which a run is declared diverged and frozen, per state (inf: none)",
     )
-    divergence_position: float = _pos(
-        math.inf,
-        "|cart position| (m) past which a run is declared diverged and frozen",
-        allow_inf=True,
-    )
-
-
-@dataclass(frozen=True)
-class Body:
-    cart_mass: float = _pos(1.0, "M, kg")
-    pole_mass: float = _pos(0.1, "m (point mass at the pole tip), kg")
-    pole_length: float = _pos(0.3, "L, m")
-    gravity: float = _pos(9.81, "g, m/s^2")
 
 
 @dataclass(frozen=True)
 class Friction:
     model: str = _spec("stribeck", str, choices=_friction.MODELS, doc="plant friction model")
-    coulomb: float = _nonneg(0.25, "Fc, N")
+    coulomb: float = _nonneg(0.25, "Fc, N (N m for a rotary plant)")
     static: float = _nonneg(0.4, "Fs (breakaway), N")
-    viscous: float = _nonneg(0.6, "Fv, N s/m")
-    stribeck_velocity: float = _pos(0.02, "vs, m/s")
-    smoothing: float = _nonneg(0.0, "eps: sign(v) -> tanh(v/eps) when > 0 (gradients), m/s")
+    viscous: float = _nonneg(0.6, "Fv, N per unit of sliding velocity")
+    stribeck_velocity: float = _pos(0.02, "vs, sliding-velocity unit (m/s or rad/s)")
+    smoothing: float = _nonneg(0.0, "eps: sign(v) -> tanh(v/eps) when > 0 (gradients)")
     lugre_stiffness: float = _pos(1e4, "LuGre sigma0, N/m (stiff: needs substeps >= 8 at 1 ms)")
     lugre_damping: float = _nonneg(100.0, "LuGre sigma1, N s/m")
+    offset: float = _spec(0.0, float, doc="constant offset force added to the friction, N")
 
 
 @dataclass(frozen=True)
@@ -111,12 +73,22 @@ class Filter:
 @dataclass(frozen=True)
 class Controller:
     state_weight: tuple = _spec(
-        (10.0, 10.0, 10.0, 10.0), tuple, low=0.0, length=4, doc="diagonal of Q"
+        (10.0, 10.0, 10.0, 10.0), tuple, low=0.0, length=STATES, doc="diagonal of the LQR Q"
     )
-    input_weight: float = _pos(1.0, "R")
+    input_weight: float = _pos(1.0, "LQR R")
+    gain: tuple | None = _spec(
+        None,
+        tuple,
+        length=STATES,
+        optional=True,
+        doc="explicit state feedback K of u = -K (x - x_ref) (default: the LQR gain)",
+    )
+    max_input: float = _pos(
+        math.inf, "saturation |u| <= max_input of the applied input (inf: none)", allow_inf=True
+    )
 
 
-COMPENSATORS = ("none", "nlga", "model", "oracle")
+COMPENSATORS = _compensators.KINDS
 
 
 @dataclass(frozen=True)
@@ -135,17 +107,28 @@ class Compensator:
         "compensator, rad/s (default: filter.bandwidth)",
         optional=True,
     )
+    model_offset: float | None = _spec(
+        None,
+        float,
+        optional=True,
+        doc="offset force of the model-based compensator (default: the plant's)",
+    )
 
 
-REFERENCES = ("sawtooth", "sine", "square", "constant")
+REFERENCES = _reference.KINDS
 
 
 @dataclass(frozen=True)
 class Reference:
-    kind: str = _spec("sawtooth", str, choices=REFERENCES, doc="cart position reference")
-    amplitude: float = _spec(0.2, float, doc="peak-to-peak (sawtooth, square) or peak (sine), m")
+    kind: str = _spec("sawtooth", str, choices=REFERENCES, doc="reference of the tracked output")
+    amplitude: float = _spec(
+        0.2, float, doc="peak-to-peak (sawtooth, square) or peak (sine), output unit"
+    )
     period: float = _pos(10.0, "s")
-    offset: float = _spec(0.0, float, doc="m")
+    offset: float = _spec(0.0, float, doc="output unit")
+    feedforward: bool = _spec(
+        False, bool, doc="reference velocity in the reference state (velocity feedforward)"
+    )
 
 
 @dataclass(frozen=True)
@@ -154,19 +137,19 @@ class Noise:
         (1e-4, 1e-2, 1e-3, 1e-2),
         tuple,
         low=0.0,
-        length=4,
-        doc="white measurement noise std per sample [m, m/s, rad, rad/s]",
+        length=STATES,
+        doc="white measurement noise std per sample and state (state units)",
     )
 
 
 @dataclass(frozen=True)
 class Disturbance:
-    std: float = _nonneg(5e-3, "white pivot torque std, held per sample, N m")
+    std: float = _nonneg(5e-3, "white disturbance std, held per sample (the plant's unit of d)")
 
 
 @dataclass(frozen=True)
 class Initial:
-    state: tuple = _spec((0.0, 0.0, 0.0, 0.0), tuple, length=4, doc="plant state at t = 0")
+    state: tuple = _spec((0.0, 0.0, 0.0, 0.0), tuple, length=STATES, doc="plant state at t = 0")
 
 
 @dataclass(frozen=True)
@@ -179,17 +162,45 @@ class Metrics:
     )
 
 
-_PLANT_DEFAULT = Body(cart_mass=1.1, pole_mass=0.11)
+@functools.cache
+def plant_sections(plant: _plants.Plant) -> tuple[type, type]:
+    """The ``[plant]`` and ``[nominal]`` section dataclasses of ``plant`` (its own keys;
+    ``[plant]`` also has ``kind``), with the plant's defaults."""
+
+    def param(q: _plants.Parameter, value: float):
+        rule = _nonneg if q.nonnegative else _pos
+        return rule(value, f"{q.doc}, {q.unit}")
+
+    kind = ("kind", str, _spec(plant.name, str, doc="which plant (jaxftc scenario --plant NAME)"))
+    simulated = [
+        (q.name, float, param(q, q.default if q.plant_default is None else q.plant_default))
+        for q in plant.parameters
+    ]
+    nominal = [(q.name, float, param(q, q.default)) for q in plant.parameters]
+    title = "".join(w.title() for w in plant.name.split("_"))
+    return (
+        dataclasses.make_dataclass(f"{title}Plant", [kind, *simulated], frozen=True),
+        dataclasses.make_dataclass(f"{title}Nominal", nominal, frozen=True),
+    )
+
+
+def _default_plant_section():
+    return plant_sections(_plants.get(DEFAULT_PLANT))[0]()
+
+
+def _default_nominal_section():
+    return plant_sections(_plants.get(DEFAULT_PLANT))[1]()
 
 
 @dataclass(frozen=True)
 class Scenario:
     """The full configuration of one closed-loop run. Build it with :meth:`from_dict`/:func:`load`
-    (validated); ``Scenario()`` is the paper's default."""
+    (validated) or :func:`default` (a plant's defaults); ``Scenario()`` is the paper's default
+    (the paper's cart-pole)."""
 
     simulation: Simulation = field(default_factory=Simulation)
-    plant: Body = field(default_factory=lambda: _PLANT_DEFAULT)
-    nominal: Body = field(default_factory=Body)
+    plant: Any = field(default_factory=_default_plant_section)
+    nominal: Any = field(default_factory=_default_nominal_section)
     friction: Friction = field(default_factory=Friction)
     filter: Filter = field(default_factory=Filter)
     controller: Controller = field(default_factory=Controller)
@@ -199,6 +210,11 @@ class Scenario:
     disturbance: Disturbance = field(default_factory=Disturbance)
     initial: Initial = field(default_factory=Initial)
     metrics: Metrics = field(default_factory=Metrics)
+
+    @property
+    def plant_model(self) -> _plants.Plant:
+        """The :class:`~jaxftc.plants.Plant` named by ``[plant] kind``."""
+        return _plants.get(self.plant.kind)
 
     # -- derived values -------------------------------------------------------------------
     @property
@@ -217,18 +233,17 @@ class Scenario:
     # -- construction ---------------------------------------------------------------------
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
-        """Validated scenario from nested ``{section: {key: value}}``; missing keys default."""
+        """Validated scenario from nested ``{section: {key: value}}``; missing keys take the
+        defaults of the plant named by ``plant.kind`` (default :data:`DEFAULT_PLANT`)."""
         if not isinstance(data, Mapping):
             raise ScenarioError(f"scenario must be a table of sections, got {type(data).__name__}")
-        sections = {}
-        for f in dataclasses.fields(cls):
-            sections[f.name] = f.default_factory()
+        plant = _plant_of(data)
+        sections = _default_sections(plant)
+        n = plant.n_states
         for name, values in data.items():
             if name not in sections:
                 raise ScenarioError(f"unknown section [{name}] (allowed: {', '.join(sections)})")
-            if not isinstance(values, Mapping):
-                raise ScenarioError(f"[{name}] must be a table of key = value, got {values!r}")
-            sections[name] = _section_from(sections[name], name, values)
+            sections[name] = section_from(sections[name], name, values, n)
         scenario = cls(**sections)
         _check_consistency(scenario)
         return scenario
@@ -246,9 +261,13 @@ class Scenario:
     def with_overrides(self, overrides: Iterable[str] | Mapping[str, Any]) -> Scenario:
         """New validated scenario with ``section.key=value`` overrides (TOML values)."""
         data = self.to_dict()
-        items = (
+        items = list(
             overrides.items() if isinstance(overrides, Mapping) else map(parse_override, overrides)
         )
+        kinds = [v for k, v in items if k == "plant.kind"]
+        if kinds and kinds[-1] != self.plant.kind:
+            # Another plant: its own keys and per-state lists, so start from its defaults.
+            data = default(_plant_of({"plant": {"kind": kinds[-1]}})).to_dict()
         for dotted, value in items:
             section, key = _split_key(dotted)
             if section not in data:
@@ -276,6 +295,54 @@ class Scenario:
                     lines.append(f"{sf.name} = {toml_value(value)}{note}")
             lines.append("")
         return "\n".join(lines)
+
+
+def _plant_of(data: Mapping[str, Any]) -> _plants.Plant:
+    table = data.get("plant", {})
+    kind = table.get("kind", DEFAULT_PLANT) if isinstance(table, Mapping) else DEFAULT_PLANT
+    if not isinstance(kind, str):
+        raise ScenarioError(f"plant.kind = {kind!r}: must be one of {', '.join(_plants.names())}")
+    try:
+        return _plants.get(kind)
+    except KeyError:
+        raise ScenarioError(
+            f"plant.kind = {kind!r}: must be one of {', '.join(_plants.names())}"
+        ) from None
+
+
+_PER_STATE = {
+    ("simulation", "state_limit"): math.inf,
+    ("controller", "state_weight"): 1.0,
+    ("noise", "state_std"): 0.0,
+    ("initial", "state"): 0.0,
+}
+
+
+def _default_sections(plant: _plants.Plant) -> dict[str, Any]:
+    """Every section of ``plant``'s default scenario, validated."""
+    sections = {f.name: f.default_factory() for f in dataclasses.fields(Scenario)}
+    plant_cls, nominal_cls = plant_sections(plant)
+    sections["plant"], sections["nominal"] = plant_cls(), nominal_cls()
+    n = plant.n_states
+    for (name, key), fill in _PER_STATE.items():
+        if len(getattr(sections[name], key)) != n:
+            sections[name] = dataclasses.replace(sections[name], **{key: (fill,) * n})
+    for name, values in plant.scenario_defaults().items():
+        sections[name] = section_from(sections[name], name, values, n)
+    return sections
+
+
+def default(plant: str | _plants.Plant = DEFAULT_PLANT) -> Scenario:
+    """The default scenario of ``plant`` (a name or a :class:`~jaxftc.plants.Plant`, which is
+    registered): what ``jaxftc scenario --plant NAME`` prints.
+
+    Raises:
+        ScenarioError: for an unknown plant name, listing the valid ones.
+    """
+    if isinstance(plant, _plants.Plant):
+        _plants.register(plant)
+        plant = plant.name
+    return Scenario.from_dict({"plant": {"kind": plant}})
 
 
 def _split_key(dotted: str) -> tuple[str, str]:
@@ -315,75 +382,6 @@ def toml_value(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} as TOML")
-
-
-def _section_from(default_section, name: str, values: Mapping[str, Any]):
-    fields = {f.name: f for f in dataclasses.fields(default_section)}
-    updates = {}
-    for key, value in values.items():
-        if key not in fields:
-            raise ScenarioError(
-                f"unknown key '{name}.{key}' (allowed in [{name}]: {', '.join(fields)})"
-            )
-        updates[key] = _coerce(f"{name}.{key}", value, fields[key].metadata)
-    return dataclasses.replace(default_section, **updates)
-
-
-def _describe(meta) -> str:
-    if meta["choices"]:
-        return "one of " + ", ".join(meta["choices"])
-    parts = []
-    if meta["low"] is not None:
-        parts.append(("> " if meta["low_open"] else ">= ") + f"{meta['low']:g}")
-    if meta["high"] is not None:
-        parts.append(f"<= {meta['high']:g}")
-    rule = " and ".join(parts) if parts else "finite"
-    if meta["allow_inf"]:
-        rule += " (inf allowed)"
-    return rule
-
-
-def _number(path: str, value: Any, meta, integer: bool):
-    what = "an integer" if integer else "a number"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{path} = {value!r}: must be {what} ({_describe(meta)})")
-    if integer:
-        if isinstance(value, float):
-            if not value.is_integer():
-                raise ScenarioError(f"{path} = {value!r}: must be an integer ({_describe(meta)})")
-            value = int(value)
-    else:
-        value = float(value)
-        if math.isnan(value) or (math.isinf(value) and not meta["allow_inf"]):
-            raise ScenarioError(f"{path} = {value!r}: must be finite ({_describe(meta)})")
-    low, high = meta["low"], meta["high"]
-    if low is not None and (value < low or (meta["low_open"] and value == low)):
-        raise ScenarioError(f"{path} = {value!r}: must be {_describe(meta)}")
-    if high is not None and value > high:
-        raise ScenarioError(f"{path} = {value!r}: must be {_describe(meta)}")
-    return value
-
-
-def _coerce(path: str, value: Any, meta):
-    kind = meta["kind"]
-    if value is None:
-        if meta["optional"]:
-            return None
-        raise ScenarioError(f"{path} = None: a value is required ({_describe(meta)})")
-    if kind is str:
-        if not isinstance(value, str):
-            raise ScenarioError(f"{path} = {value!r}: must be a string, {_describe(meta)}")
-        if meta["choices"] and value not in meta["choices"]:
-            raise ScenarioError(f"{path} = {value!r}: must be {_describe(meta)}")
-        return value
-    if kind is tuple:
-        n = meta["length"]
-        if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise ScenarioError(
-                f"{path} = {value!r}: must be a list of {n} numbers ({_describe(meta)})"
-            )
-        return tuple(_number(f"{path}[{i}]", v, meta, False) for i, v in enumerate(value))
-    return _number(path, value, meta, kind is int)
 
 
 def _check_consistency(s: Scenario) -> None:

@@ -1,4 +1,4 @@
-"""Cart-pole plant in input-affine form (paper Eq. 2-3, checked in MODEL.md).
+"""The paper's cart-pole in input-affine form (paper Eq. 2-3; ``docs/model.md``).
 
 State ``x = [cart_position, cart_velocity, pole_angle, pole_angular_velocity]``
 (m, m/s, rad, rad/s), pole angle measured from the upright, positive towards +x.
@@ -10,12 +10,16 @@ through the same vector field as ``u``, and ``d`` is a torque at the pole pivot 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+
+from .base import Parameter, Plant, State, stack
 
 
 class CartPoleParams(NamedTuple):
@@ -91,31 +95,30 @@ def _sin_cos_jvp(primals, tangents):
     return (s, c), (c * dx, -s * dx)
 
 
-def _mass_matrix_det(x: Array, p: CartPoleParams) -> Array:
-    s = sin_cos(x[2])[0]
-    return p.cart_mass + p.pole_mass * s * s
+def _fields(x, p: CartPoleParams):
+    M, m, L, g = p
+    s, c = sin_cos(x[2])
+    D = M + m * s * s
+    zero = jnp.zeros_like(D)
+    drift = (
+        x[1],
+        (m * L * x[3] ** 2 * s - m * g * s * c) / D,
+        x[3],
+        ((M + m) * g * s - m * L * x[3] ** 2 * s * c) / (D * L),
+    )
+    inp = (zero, 1.0 / D, zero, -c / (D * L))
+    dist = (zero, -c / (D * L), zero, (M + m) / (m * D * L**2))
+    return drift, inp, dist
 
 
 def drift(x: Array, p: CartPoleParams) -> Array:
     """Drift vector field ``n(x)`` of paper Eq. 3. Shape ``(4,)``."""
-    M, m, L, g = p
-    s, c = sin_cos(x[2])
-    D = _mass_matrix_det(x, p)
-    return jnp.stack(
-        [
-            x[1],
-            (m * L * x[3] ** 2 * s - m * g * s * c) / D,
-            x[3],
-            ((M + m) * g * s - m * L * x[3] ** 2 * s * c) / (D * L),
-        ]
-    )
+    return stack(_fields(x, p)[0])
 
 
 def input_field(x: Array, p: CartPoleParams) -> Array:
     """Input vector field ``g(x)`` (equal to the fault field ``l(x)``). Shape ``(4,)``."""
-    D = _mass_matrix_det(x, p)
-    zero = jnp.zeros_like(D)
-    return jnp.stack([zero, 1.0 / D, zero, -sin_cos(x[2])[1] / (D * p.pole_length)])
+    return stack(_fields(x, p)[1])
 
 
 fault_field = input_field
@@ -124,10 +127,7 @@ fault_field = input_field
 
 def disturbance_field(x: Array, p: CartPoleParams) -> Array:
     """Pivot-torque vector field ``p_d(x)`` of paper Eq. 3. Shape ``(4,)``."""
-    M, m, L, _ = p
-    D = _mass_matrix_det(x, p)
-    zero = jnp.zeros_like(D)
-    return jnp.stack([zero, -sin_cos(x[2])[1] / (D * L), zero, (M + m) / (m * D * L**2)])
+    return stack(_fields(x, p)[2])
 
 
 def vector_field(x: Array, u: Array, friction: Array, d: Array, p: CartPoleParams) -> Array:
@@ -187,3 +187,84 @@ def horizontal_momentum_velocity(x: Array, p: CartPoleParams) -> Array:
     """
     M, m, L, _ = p
     return x[1] + m * L * x[3] * sin_cos(x[2])[1] / (M + m)
+
+
+@dataclass(frozen=True)
+class CartPole(Plant):
+    """The paper's cart-pole: friction on the cart, a torque disturbance at the pivot.
+
+    State ``[cart_position, cart_velocity, pole_angle, pole_angular_velocity]``; tracked output
+    the cart position; decoupled output the horizontal momentum over ``M + m`` (Eq. 13); LQR on
+    the upright linearisation at the origin (MODEL.md's ``A, B``)."""
+
+    name: ClassVar[str] = "cart_pole"
+    title: ClassVar[str] = "cart-pole (the paper's)"
+    states: ClassVar[tuple[State, ...]] = (
+        State("cart_position", "m"),
+        State("cart_velocity", "m/s"),
+        State("pole_angle", "rad", "from the upright, positive tilts the tip towards +x"),
+        State("pole_angular_velocity", "rad/s"),
+    )
+    parameters: ClassVar[tuple[Parameter, ...]] = (
+        Parameter("cart_mass", 1.0, "kg", "M", plant_default=1.1),
+        Parameter("pole_mass", 0.1, "kg", "m (point mass at the pole tip)", plant_default=0.11),
+        Parameter("pole_length", 0.3, "m", "L"),
+        Parameter("gravity", 9.81, "m/s^2", "g"),
+    )
+    Params: ClassVar[type] = CartPoleParams
+    velocity_index: ClassVar[int] = 1
+    input_unit: ClassVar[str] = "N"
+    output_name: ClassVar[str] = "cart position"
+    output_unit: ClassVar[str] = "m"
+    excursion_name: ClassVar[str] = "theta"
+    excursion_unit: ClassVar[str] = "rad"
+    divergence_limits: ClassVar[tuple[float, ...]] = (5.0, math.inf, 1.0, math.inf)
+    excursion_bound: ClassVar[float] = 0.2  # the paper's Fig. 5-6 runs stay within 0.2 rad
+
+    def drift(self, x, p):
+        return _fields(x, p)[0]
+
+    def input_field(self, x, p):
+        return _fields(x, p)[1]
+
+    def disturbance_field(self, x, p):
+        return _fields(x, p)[2]
+
+    def vector_field(self, x, u, friction, d, p):
+        return vector_field_components(x, u, friction, d, p)
+
+    def decoupled_output(self, x, p):
+        return horizontal_momentum_velocity(x, p)
+
+    def state_scale(self):
+        return (1.0, 2.0, 1.4, 5.0)
+
+    def tracked_output(self, x):
+        return x[0]
+
+    def reference_state(self, r, r_dot):
+        zero = jnp.zeros_like(r)
+        return (r, r_dot, zero, zero)
+
+    def excursion(self, x):
+        return x[2]
+
+    def default_distribution(self):
+        u = _uniform
+        return {
+            "plant.cart_mass": u(0.9, 1.1),
+            "plant.pole_mass": u(0.9, 1.1),
+            "plant.pole_length": u(0.95, 1.05),
+            "friction_scale": {"family": "fixed", "value": 1.0},
+            "friction.coulomb": u(0.7, 2.0),
+            "friction.static": u(0.7, 2.0),
+            "friction.viscous": u(0.7, 2.0),
+            "friction.stribeck_velocity": {"family": "scenario"},
+            "noise_std": u(0.5, 2.0),
+            "disturbance_std": u(0.5, 2.0),
+            "initial.pole_angle": {"family": "uniform", "low": -0.05, "high": 0.05},
+        }
+
+
+def _uniform(low: float, high: float) -> dict:
+    return {"family": "uniform", "low": low, "high": high}

@@ -1,0 +1,166 @@
+"""One validator for every configuration field of jaxftc and the tools built on it.
+
+A field is declared with :func:`spec` (a ``dataclasses.field`` whose metadata says its type and
+rule) and checked with :func:`coerce`; every bad value raises :class:`ScenarioError` with one
+line naming the field, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+STATES = "states"
+"""``length`` of a per-state list: as many entries as the plant has states."""
+
+
+class ScenarioError(ValueError):
+    """A configuration value is invalid; the message names the field, the value and the rule."""
+
+
+def spec(
+    default,
+    kind,
+    *,
+    low=None,
+    high=None,
+    low_open=False,
+    choices=None,
+    length=None,
+    optional=False,
+    allow_inf=False,
+    doc="",
+):
+    """A dataclass field with its validation rule in the metadata.
+
+    Args:
+        default: the default value (``None`` with ``optional``: "follow another value").
+        kind: ``float``, ``int``, ``bool``, ``str`` or ``tuple`` (a list of floats).
+        low, high, low_open: bounds (``low_open``: ``> low``).
+        choices: allowed strings.
+        length: a tuple's length (an int, or :data:`STATES`).
+        optional: ``None`` is allowed.
+        allow_inf: ``+-inf`` is allowed (a float within the bounds).
+        doc: one line, with the unit.
+    """
+    return dataclasses.field(
+        default=default,
+        metadata=dict(
+            kind=kind,
+            low=low,
+            high=high,
+            low_open=low_open,
+            choices=choices,
+            length=length,
+            optional=optional,
+            allow_inf=allow_inf,
+            doc=doc,
+        ),
+    )
+
+
+def positive(default, doc, **kw):
+    return spec(default, float, low=0.0, low_open=True, doc=doc, **kw)
+
+
+def nonnegative(default, doc, **kw):
+    return spec(default, float, low=0.0, doc=doc, **kw)
+
+
+def describe(meta) -> str:
+    """The rule of a field, in words."""
+    if meta["kind"] is bool:
+        return "true or false"
+    if meta["choices"]:
+        return "one of " + ", ".join(meta["choices"])
+    parts = []
+    if meta["low"] is not None:
+        parts.append(("> " if meta["low_open"] else ">= ") + f"{meta['low']:g}")
+    if meta["high"] is not None:
+        parts.append(f"<= {meta['high']:g}")
+    rule = " and ".join(parts) if parts else "finite"
+    if meta["allow_inf"]:
+        rule += " (inf allowed)"
+    return rule
+
+
+def number(path: str, value: Any, meta, integer: bool = False):
+    """A number checked against ``meta``'s bounds (an int when ``integer``)."""
+    what = "an integer" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{path} = {value!r}: must be {what} ({describe(meta)})")
+    if integer:
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ScenarioError(f"{path} = {value!r}: must be an integer ({describe(meta)})")
+            value = int(value)
+    else:
+        value = float(value)
+        if math.isnan(value) or (math.isinf(value) and not meta["allow_inf"]):
+            raise ScenarioError(f"{path} = {value!r}: must be finite ({describe(meta)})")
+    low, high = meta["low"], meta["high"]
+    if low is not None and (value < low or (meta["low_open"] and value == low)):
+        raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
+    if high is not None and value > high:
+        raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
+    return value
+
+
+def coerce(path: str, value: Any, meta, n_states: int | None = None):
+    """``value`` validated against a field's metadata (see :func:`spec`) and normalised
+    (ints to floats where floats are asked for, lists to tuples).
+
+    Args:
+        path: the field's name in messages (``section.key``).
+        n_states: the plant's number of states, for :data:`STATES` lengths.
+    """
+    kind = meta["kind"]
+    if value is None:
+        if meta["optional"]:
+            return None
+        raise ScenarioError(f"{path} = None: a value is required ({describe(meta)})")
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{path} = {value!r}: must be true or false")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{path} = {value!r}: must be a string, {describe(meta)}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
+        return value
+    if kind is tuple:
+        n = n_states if meta["length"] == STATES else meta["length"]
+        if not isinstance(value, (list, tuple)) or len(value) != n:
+            raise ScenarioError(
+                f"{path} = {value!r}: must be a list of {n} numbers ({describe(meta)})"
+            )
+        return tuple(number(f"{path}[{i}]", v, meta) for i, v in enumerate(value))
+    return number(path, value, meta, kind is int)
+
+
+def section_from(default_section, name: str, values: Mapping[str, Any], n_states=None):
+    """A copy of the dataclass ``default_section`` with ``values`` validated and applied.
+
+    Raises:
+        ScenarioError: for an unknown key (listing the allowed ones) or a bad value.
+    """
+    if not isinstance(values, Mapping):
+        raise ScenarioError(f"[{name}] must be a table of key = value, got {values!r}")
+    fields = {f.name: f for f in dataclasses.fields(default_section)}
+    updates = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise ScenarioError(
+                f"unknown key '{name}.{key}' (allowed in [{name}]: {', '.join(fields)})"
+            )
+        updates[key] = coerce(f"{name}.{key}", value, fields[key].metadata, n_states)
+    return dataclasses.replace(default_section, **updates)
+
+
+def integer(table: Mapping[str, Any], key: str, default: int, low: int, prefix: str) -> int:
+    """``table[key]`` (or ``default``) as an integer ``>= low``; errors name ``prefix.key``."""
+    meta = spec(default, int, low=low).metadata
+    return number(f"{prefix}.{key}", table.get(key, default), meta, integer=True)
