@@ -3,7 +3,11 @@
 Subcommands of jaxftc itself: ``simulate``, ``reproduce``, ``scenario``. Tools built on jaxftc
 (``montecarlo``, ``tuning``) add theirs through the ``jaxftc.commands`` entry-point group: each
 entry point names a function ``add_parser(subparsers)`` that adds a subparser and sets
-``func(args) -> int`` as its default. jaxftc never imports those packages directly.
+``func(args) -> int`` as its default. The scenario sections a tool owns (tables of the same TOML
+that jaxftc does not read, like ``[montecarlo]``) are the attribute ``sections`` of that
+function, a tuple of names: ``simulate`` and ``reproduce`` accept and ignore them, so one file
+serves every command. jaxftc never imports those packages directly
+(:func:`~jaxftc.commandline.tool_commands`, :func:`~jaxftc.commandline.tool_sections`).
 
 Errors in the input (:class:`~jaxftc.scenario.ScenarioError`) become one line on stderr and
 exit code 2, before anything is compiled.
@@ -13,69 +17,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from importlib import metadata
 from pathlib import Path
 
-from .scenario import ScenarioError
-
-EXIT_USAGE = 2
-TOOL_SECTIONS = ("montecarlo", "tuning")
-"""Sections of a scenario TOML owned by the tools built on jaxftc: ``simulate`` and
-``reproduce`` accept and ignore them, so one file serves every command."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, like every other bad input
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def add_scenario_options(parser: argparse.ArgumentParser) -> None:
-    """``--config FILE`` and repeatable ``--set section.key=value``."""
-    parser.add_argument("--config", metavar="FILE", help="scenario TOML (see `jaxftc scenario`)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one scenario value (TOML syntax; repeatable)",
-    )
-
-
-def load_scenario_args(args, extra_sections=()):
-    """Validated ``(scenario, extras)`` from ``--config``/``--set`` (see :func:`scenario.load`)."""
-    from .scenario import load
-
-    return load(args.config, args.overrides, extra_sections)
-
-
-def enable_dtype(dtype: str) -> None:
-    """Turn on 64-bit JAX when the run asks for float64 (must precede any JAX computation)."""
-    import jax
-
-    if dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-
-
-def provenance(scenario=None, seed=None, **extra) -> dict:
-    """The record written next to every output: command, versions, machine, scenario, seed."""
-    from .provenance import machine, versions
-
-    out = {
-        "command": " ".join(shlex.quote(a) for a in sys.argv),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "versions": versions(),
-        "machine": machine(),
-    }
-    if scenario is not None:
-        out["scenario"] = scenario.to_dict()
-    if seed is not None:
-        out["seed"] = seed
-    out.update(extra)
-    return out
+from .commandline import (
+    ArgumentParser,
+    add_scenario_options,
+    enable_dtype,
+    load_scenario_args,
+    run,
+    tool_commands,
+    tool_sections,
+)
 
 
 def _cmd_scenario(args) -> int:
@@ -86,7 +41,7 @@ def _cmd_scenario(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    scenario, _ = load_scenario_args(args, TOOL_SECTIONS)
+    scenario, _ = load_scenario_args(args, tool_sections())
     out = Path(args.out)
     enable_dtype(scenario.simulation.dtype)
 
@@ -94,7 +49,7 @@ def _cmd_simulate(args) -> int:
     import numpy as np
 
     from . import plots
-    from .provenance import write_json
+    from .provenance import record, write_json
     from .rollout import build, rollout
 
     loop = build(scenario)
@@ -107,7 +62,7 @@ def _cmd_simulate(args) -> int:
     traj = jax.tree.map(np.asarray, traj)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "trajectory.npz", **traj._asdict())
-    summary = provenance(
+    summary = record(
         scenario,
         seed=scenario.simulation.seed,
         metrics={k: np.asarray(v).item() for k, v in metrics._asdict().items()},
@@ -145,12 +100,12 @@ def _cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = ArgumentParser(
         prog="jaxftc",
         description="Friction compensation as active fault-tolerant control (NLGA filter + LQR).",
     )
     parser.add_argument("--version", action="version", version=_version())
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     p = sub.add_parser("simulate", help="run one scenario; write trajectory, summary and plot")
     add_scenario_options(p)
@@ -166,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=32,
         metavar="N",
-        help="seeds of the robustness sweep of the claims (default 32)",
+        help="seeds of the robustness sweep of the claims",
     )
     p.add_argument("--json", action="store_true", help="print the metrics on stdout")
     p.set_defaults(func=_cmd_reproduce)
@@ -174,12 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print the default scenario as TOML")
     p.set_defaults(func=_cmd_scenario)
 
-    for ep in metadata.entry_points(group="jaxftc.commands"):
-        try:
-            add = ep.load()
-        except (ImportError, AttributeError) as e:
-            print(f"jaxftc: warning: command {ep.name!r} unavailable ({e})", file=sys.stderr)
-            continue
+    for add in tool_commands():
         add(sub)
     return parser
 
@@ -189,18 +139,6 @@ def _version() -> str:
         return metadata.version("jaxftc")
     except metadata.PackageNotFoundError:
         return "unknown"
-
-
-def run(func, args) -> int:
-    """Call ``func(args)``, turning input errors into one line on stderr and exit code 2."""
-    try:
-        return func(args)
-    except ScenarioError as e:
-        print(f"jaxftc: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("jaxftc: interrupted", file=sys.stderr)
-        return 130
 
 
 def main(argv=None) -> int:

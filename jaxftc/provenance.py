@@ -1,11 +1,15 @@
-"""What produced an output: versions, machine, devices; and atomic file writing."""
+"""What produced an output: the record written next to it (command, versions, machine,
+scenario, seed), and atomic file writing."""
 
 from __future__ import annotations
 
 import json
 import os
 import platform
+import shlex
+import sys
 import tempfile
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -46,6 +50,34 @@ def machine() -> dict[str, Any]:
         "devices": [str(d) for d in jax.devices()],
         "x64": bool(jax.config.jax_enable_x64),
     }
+
+
+def record(scenario=None, seed=None, **extra) -> dict[str, Any]:
+    """The record written next to every output.
+
+    Args:
+        scenario: the :class:`~jaxftc.scenario.Scenario` run, stored as ``scenario`` (its
+            ``to_dict()``) when given.
+        seed: the root seed, stored as ``seed`` when given.
+        **extra: further entries, added last (they replace any of the above).
+
+    Returns:
+        ``{"command", "created", "versions", "machine"}``, then ``scenario``, ``seed`` and
+        ``extra``: the command line (``sys.argv``, shell-quoted), the local time,
+        :func:`versions`, :func:`machine`.
+    """
+    out = {
+        "command": " ".join(shlex.quote(a) for a in sys.argv),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "versions": versions(),
+        "machine": machine(),
+    }
+    if scenario is not None:
+        out["scenario"] = scenario.to_dict()
+    if seed is not None:
+        out["seed"] = seed
+    out.update(extra)
+    return out
 
 
 def to_jsonable(value: Any) -> Any:

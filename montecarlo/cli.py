@@ -21,8 +21,13 @@ import socket
 import subprocess
 import sys
 
-from jaxftc.cli import EXIT_USAGE, add_scenario_options, enable_dtype, load_scenario_args
-from jaxftc.cli import run as run_cli
+from jaxftc.commandline import (
+    ArgumentParser,
+    add_scenario_options,
+    enable_dtype,
+    load_scenario_args,
+)
+from jaxftc.commandline import run as run_cli
 
 from . import config as _config
 
@@ -31,11 +36,11 @@ DEFAULT_OUT = "out/montecarlo"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_options(p)
-    p.add_argument("--runs", type=int, default=None, metavar="N", help="runs (default 1000)")
+    p.add_argument("--runs", type=int, default=None, metavar="N", help="runs (default: 1000)")
     p.add_argument("--chunk-size", type=int, default=None, metavar="C", help="runs per chunk")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="root seed")
     p.add_argument("--dtype", choices=("float32", "float64"), default=None)
-    p.add_argument("--out", default=None, metavar="DIR", help=f"output (default {DEFAULT_OUT})")
+    p.add_argument("--out", default=None, metavar="DIR", help=f"output (default: {DEFAULT_OUT})")
     p.add_argument("--resume", default=None, metavar="DIR", help="complete the run in DIR")
     p.add_argument("--json", action="store_true", help="print the summary on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -54,10 +59,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def add_parser(subparsers) -> None:
     """Entry point of the ``jaxftc.commands`` group: adds ``montecarlo``."""
     p = subparsers.add_parser(
-        "montecarlo", help="robustness Monte Carlo: paired compensators over sampled scenarios"
+        "montecarlo",
+        help="robustness Monte Carlo: paired compensators over sampled scenarios",
+        description=__doc__,
     )
     add_arguments(p)
     p.set_defaults(func=command)
+
+
+add_parser.sections = ("montecarlo",)  # the scenario table it owns (see jaxftc.cli)
 
 
 def resolve(args) -> tuple[_config.MonteCarloConfig, str, bool]:
@@ -234,13 +244,8 @@ def _command(args, cfg, directory, resume) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, like every other bad input
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
 def main(argv=None) -> int:
-    parser = _Parser(prog="python -m montecarlo", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="python -m montecarlo", description=__doc__)
     add_arguments(parser)
     args = parser.parse_args(argv)
     return run_cli(command, args)

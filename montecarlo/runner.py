@@ -10,8 +10,7 @@ from typing import Any
 import jax
 
 import jaxftc
-from jaxftc.cli import provenance
-from jaxftc.provenance import write_json
+from jaxftc.provenance import record, write_json
 
 from . import report, store
 from .config import MonteCarloConfig
@@ -95,7 +94,7 @@ def run(
         plots = report.plots(directory, cfg, result, env)
         write_json(
             directory / "run.json",
-            provenance(
+            record(
                 cfg.scenario,
                 seed=cfg.seed,
                 montecarlo=cfg.to_dict()["montecarlo"],

@@ -249,7 +249,9 @@ def test_per_step_noise_stream_statistics():
 
 
 def test_local_process_command_line_carries_every_run_option():
-    parser = cli._Parser(prog="montecarlo")
+    from jaxftc.commandline import ArgumentParser
+
+    parser = ArgumentParser(prog="montecarlo")
     cli.add_arguments(parser)
     argv = [
         "--config",

@@ -1,4 +1,4 @@
-"""``jaxftc tune`` (entry point ``tuning.cli:add_parser``) and ``python -m tuning``.
+"""``jaxftc tune`` (and ``python -m tuning``): tune the filter gains through the closed loop.
 
 Settings come from the scenario TOML's ``[tuning]`` table, ``--set tuning.key=value`` and the
 options below (in increasing precedence). The runs are those of ``jaxftc montecarlo`` for the
@@ -16,12 +16,12 @@ import json
 import sys
 from pathlib import Path
 
-from jaxftc.cli import (
-    EXIT_USAGE,
+from jaxftc import provenance
+from jaxftc.commandline import (
+    ArgumentParser,
     add_scenario_options,
     enable_dtype,
     load_scenario_args,
-    provenance,
     run,
 )
 from jaxftc.scenario import ScenarioError
@@ -33,19 +33,28 @@ def add_tune_options(parser: argparse.ArgumentParser) -> None:
     """The options of ``jaxftc tune`` (each also settable as ``--set tuning.<key>=...``)."""
     add_scenario_options(parser)
     a = parser.add_argument
-    a("--params", metavar="P1,P2", help="tuned parameters (default filter.beta,filter.lam)")
-    a("--steps", type=int, metavar="N", help="maximum optimiser steps (default 100)")
-    a("--batch", type=int, metavar="B", help="training runs (default 64)")
-    a("--heldout-batch", type=int, metavar="H", help="held-out runs (default 64)")
-    a("--seed", type=int, metavar="S", help="root seed of the training runs (default 0)")
-    a("--heldout-seed", type=int, metavar="S", help="root seed of the held-out runs (seed + 1)")
-    a("--learning-rate", type=float, metavar="LR", help="peak step in log space (default 0.1)")
+    a(
+        "--params",
+        metavar="P1,P2",
+        help="tuned parameters (default: filter.forgetting_factor,filter.bandwidth)",
+    )
+    a("--steps", type=int, metavar="N", help="maximum optimiser steps (default: 100)")
+    a("--batch", type=int, metavar="B", help="training runs (default: 64)")
+    a("--heldout-batch", type=int, metavar="H", help="held-out runs (default: 64)")
+    a("--seed", type=int, metavar="S", help="root seed of the training runs (default: 0)")
+    a(
+        "--heldout-seed",
+        type=int,
+        metavar="S",
+        help="root seed of the held-out runs (default: seed + 1)",
+    )
+    a("--learning-rate", type=float, metavar="LR", help="peak step in log space (default: 0.1)")
     a(
         "--bound",
         action="append",
         default=[],
         metavar="NAME=LOW,HIGH",
-        help="bounds of one parameter (repeatable; default value/10 .. value*10)",
+        help="bounds of one parameter (repeatable; default: value/10 .. value*10)",
     )
     a(
         "--objective",
@@ -53,8 +62,13 @@ def add_tune_options(parser: argparse.ArgumentParser) -> None:
         help="friction_estimate (default), tracking, control_effort, or weights "
         "'friction_estimate=1,tracking=10'",
     )
-    a("--smoothing", type=float, metavar="EPS", help="training friction tanh(v/EPS), m/s (1e-3)")
-    a("--grid", type=int, metavar="N", help="check grid points per axis (default 9; 0 = none)")
+    a(
+        "--smoothing",
+        type=float,
+        metavar="EPS",
+        help="training friction tanh(v/EPS), m/s (default: 1e-3)",
+    )
+    a("--grid", type=int, metavar="N", help="check grid points per axis, 0 = none (default: 9)")
     a(
         "--no-distribution",
         action="store_true",
@@ -70,11 +84,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "tune",
         help="tune the filter gains by gradient descent through the closed loop",
-        description=__doc__.split("\n\n")[0],
+        description=__doc__,
     )
     add_tune_options(p)
     p.set_defaults(func=cmd_tune)
     return p
+
+
+# The scenario table it owns (see jaxftc.cli); it reads [montecarlo] too, which montecarlo owns.
+add_parser.sections = ("tuning",)
 
 
 def _option_table(args) -> dict:
@@ -129,7 +147,7 @@ def cmd_tune(args) -> int:
     if config.distribution:
         run_scenario, dist = monte_carlo_setting(scenario, extras.get("montecarlo"))
     out = Path(args.out)
-    record = provenance(run_scenario, seed=config.seed)
+    record = provenance.record(run_scenario, seed=config.seed)
     try:
         report = tune(
             run_scenario,
@@ -158,14 +176,9 @@ def cmd_tune(args) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, as jaxftc does
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
 def main(argv=None) -> int:
     """``python -m tuning [options]`` (the options of ``jaxftc tune``)."""
-    parser = _Parser(prog="python -m tuning", description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(prog="python -m tuning", description=__doc__)
     add_tune_options(parser)
     args = parser.parse_args(argv)
     return run(cmd_tune, args)
