@@ -186,8 +186,15 @@ def loop_constants(loop) -> LoopConstants:
         raise ValueError(f"baseline supports the sawtooth reference only, got {cfg.reference!r}")
     if cfg.friction_model not in ("stribeck", "coulomb_viscous"):
         raise ValueError(f"baseline supports static friction only, got {cfg.friction_model!r}")
+    from jaxftc import compensators
+
+    if cfg.plant.name != "cart_pole" or cfg.feedforward or np.isfinite(p.max_input):
+        raise ValueError("baseline is the cart-pole loop without feedforward or saturation")
+    if float(p.friction_offset) != 0.0:
+        raise ValueError("baseline has no friction offset")
     sel = np.asarray(p.compensator)
-    if not (sel[0] == 1 or sel[1] == 1):
+    none, nlga = compensators.index("none"), compensators.index("nlga")
+    if not (sel[none] == 1 or sel[nlga] == 1):
         raise ValueError("baseline supports the 'none' and 'nlga' compensators only")
     f = p.friction
     return LoopConstants(
@@ -203,7 +210,7 @@ def loop_constants(loop) -> LoopConstants:
         stribeck_velocity=s(f.stribeck_velocity),
         smoothing=s(f.smoothing),
         gain=tuple(s(v) for v in np.asarray(p.gain)),
-        compensate=bool(sel[1] == 1),
+        compensate=bool(sel[nlga] == 1),
         switch_on=s(p.switch_on),
         amplitude=s(p.reference.amplitude),
         period=s(p.reference.period),
@@ -253,7 +260,7 @@ def numpy_closed_loop(c: LoopConstants, batch: int, noise_at, record: bool = Fal
 
     Returns:
         ``metrics`` (dict of ``(batch,)`` arrays: ``tracking_rmse``, ``friction_estimate_rmse``,
-        ``control_effort``, ``max_abs_angle``), and the recording when asked for.
+        ``control_effort``, ``max_abs_excursion``: the pole angle), and the recording if asked.
     """
     dt = c.dtype
     M, m, L, g = c.plant
@@ -317,7 +324,7 @@ def numpy_closed_loop(c: LoopConstants, batch: int, noise_at, record: bool = Fal
         tracking_rmse=np.sqrt(acc["track"] / n),
         friction_estimate_rmse=np.sqrt(acc["est"] / n),
         control_effort=np.sqrt(acc["ctrl"] / n),
-        max_abs_angle=acc["angle"],
+        max_abs_excursion=acc["angle"],
     )
     if not record:
         return metrics

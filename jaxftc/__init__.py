@@ -14,6 +14,8 @@ from . import nlga as nlga
 from . import plants as plants
 from . import reference as reference
 from .metrics import Metrics as Metrics
+from .nlga import DesignError as DesignError
+from .plants import Plant as Plant
 from .rollout import ClosedLoop as ClosedLoop
 from .rollout import LoopConfig as LoopConfig
 from .rollout import LoopParams as LoopParams
@@ -26,7 +28,5 @@ from .scenario import Scenario as Scenario
 from .scenario import ScenarioError as ScenarioError
 from .scenario import default as default_scenario  # noqa: F401  (public alias)
 from .scenario import load as load_scenario  # noqa: F401  (public alias)
-from .nlga import DesignError as DesignError
-from .plants import Plant as Plant
 
 __version__ = "0.1.0"

@@ -34,9 +34,14 @@ from .commandline import (
 
 
 def _cmd_scenario(args) -> int:
-    from .scenario import Scenario
+    from . import plants
+    from .scenario import ScenarioError, default
 
-    sys.stdout.write(Scenario().to_toml())
+    if args.plant not in plants.names():
+        raise ScenarioError(
+            f"--plant {args.plant!r}: unknown plant (valid: {', '.join(plants.names())})"
+        )
+    sys.stdout.write(default(args.plant).to_toml())
     return 0
 
 
@@ -67,6 +72,12 @@ def _cmd_simulate(args) -> int:
         seed=scenario.simulation.seed,
         metrics={k: np.asarray(v).item() for k, v in metrics._asdict().items()},
         metrics_window_s=list(scenario.window),
+        plant={
+            "kind": scenario.plant.kind,
+            "states": [f"{st.name} [{st.unit}]" for st in scenario.plant_model.states],
+        },
+        controller_gain=np.asarray(loop.params.gain).tolist(),
+        controller_gain_source="controller.gain" if scenario.controller.gain else "LQR",
         compile_s=t1 - t0,
         run_s=t2 - t1,
     )
@@ -84,9 +95,11 @@ def _cmd_simulate(args) -> int:
     if args.json:
         print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
     else:
+        plant = scenario.plant_model
         print(
-            f"tracking RMSE {m['tracking_rmse']:.4g} m, friction-estimate RMSE "
-            f"{m['friction_estimate_rmse']:.4g} N, max |theta| {m['max_abs_angle']:.3g} rad "
+            f"{plant.name}: tracking RMSE {m['tracking_rmse']:.4g} {plant.output_unit}, "
+            f"friction-estimate RMSE {m['friction_estimate_rmse']:.4g} {plant.input_unit}, "
+            f"max |{plant.excursion_name}| {m['max_abs_excursion']:.3g} {plant.excursion_unit} "
             f"over t in [{scenario.window[0]:g}, {scenario.window[1]:g}) s -> {out}",
             file=sys.stderr,
         )
@@ -102,7 +115,8 @@ def _cmd_reproduce(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
         prog="jaxftc",
-        description="Friction compensation as active fault-tolerant control (NLGA filter + LQR).",
+        description="Friction compensation as active fault-tolerant control (NLGA filter + LQR), "
+        "for the cart-pole, a two-mass servo drive, the EMPS linear axis or your own plant.",
     )
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
@@ -126,7 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics on stdout")
     p.set_defaults(func=_cmd_reproduce)
 
-    p = sub.add_parser("scenario", help="print the default scenario as TOML")
+    p = sub.add_parser("scenario", help="print a plant's complete default scenario as TOML")
+    p.add_argument(
+        "--plant",
+        default="cart_pole",
+        metavar="NAME",
+        help="plant: cart_pole, two_mass, linear_axis (or one registered from Python)",
+    )
     p.set_defaults(func=_cmd_scenario)
 
     for add in tool_commands():

@@ -144,10 +144,13 @@ def tool_sections() -> tuple[str, ...]:
 
 
 def run(func, args) -> int:
-    """Call ``func(args)``, turning input errors into one line on stderr and exit code 2."""
+    """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
+    decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2."""
+    from .nlga import DesignError
+
     try:
         return func(args)
-    except ScenarioError as e:
+    except (ScenarioError, DesignError) as e:
         print(f"jaxftc: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

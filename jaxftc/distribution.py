@@ -1,21 +1,37 @@
-"""Scenario distributions: which leaves of a built closed loop are random, and how.
+"""Scenario distributions: which leaves of a built closed loop are random, and how, for any plant.
 
 A :class:`Distribution` is a frozen, validated description (parsed from the ``[montecarlo]``
 table of a scenario TOML); :func:`sample` ``(dist, loop, key)`` is a pure, jittable and
 vmappable function that returns a perturbed copy of a built :class:`~jaxftc.ClosedLoop` and the
 values it drew. Nothing is recompiled between draws: only leaves change.
 
-TOML format (one entry per parameter; a parameter left out keeps its default distribution)::
+Parameters are named by what they perturb (:func:`parameters` lists a plant's):
+
+======================  ==================================  =====================================
+name                    reference value (``relative``)      perturbs
+======================  ==================================  =====================================
+``plant.<key>``         the nominal model's ``<key>``       the simulated plant's ``<key>``
+``friction_scale``      1 (a common factor)                 plant ``Fc``, ``Fs``, ``Fv`` together
+``friction.<key>``      the scenario's value                the plant's friction (``coulomb``,
+                                                            ``static``, ``viscous``,
+                                                            ``stribeck_velocity``, ``offset``)
+``noise_std``           scenario noise std (every state)    ``noise_std`` (relative only)
+``disturbance_std``     scenario disturbance std            ``disturbance_std``
+``initial.<state>``     (absolute only), state unit         that state's initial value
+======================  ==================================  =====================================
+
+TOML format (one entry per parameter; a parameter left out keeps the plant's default)::
 
     [montecarlo]
-    cart_mass = { family = "uniform", low = 0.9, high = 1.1 }       # x nominal M
-    coulomb = { family = "lognormal", median = 1.2, sigma = 0.3 }   # x scenario Fc
-    initial_angle = { family = "truncated", mean = 0, std = 0.03, low = -0.05, high = 0.05 }
-    pole_length = 1.05        # a bare number: fixed, in the parameter's default mode
-    disturbance_std = { family = "scenario" }                        # not sampled
+    "plant.cart_mass" = { family = "uniform", low = 0.9, high = 1.1 }     # x nominal M
+    "friction.coulomb" = { family = "lognormal", median = 1.2, sigma = 0.3 }
+    "initial.pole_angle" = { family = "truncated", mean = 0, std = 0.03, low = -0.05, high = 0.05 }
 
-and on the command line ``--set 'montecarlo.cart_mass={family="normal", mean=1, std=0.02}'``
-(the value is TOML) or ``--set montecarlo.coulomb=2``.
+    [montecarlo.plant]            # the same, as a sub-table
+    pole_length = 1.05            # a bare number: fixed, in the parameter's default mode
+
+and on the command line ``--set 'montecarlo.plant.cart_mass={family="normal", mean=1, std=0.02}'``
+(the value is TOML) or ``--set montecarlo.friction.coulomb=2``.
 
 Families and their keys:
 
@@ -28,42 +44,26 @@ Families and their keys:
 
 Every entry may set ``relative = true`` (the draw multiplies the parameter's *reference value*)
 or ``false`` (the draw is the value itself, in SI units); the default is the parameter's
-default mode in :data:`PARAMETERS`. A distribution whose support leaves the physical range of
-its parameter (a negative mass, a negative std) is refused.
-
-Parameters (reference value for ``relative``; what is changed in :class:`~jaxftc.LoopParams`):
-
-==================  ==================================  ==========================================
-name                reference value                     perturbs
-==================  ==================================  ==========================================
-cart_mass           nominal model ``M``                 ``plant.cart_mass``
-pole_mass           nominal model ``m``                 ``plant.pole_mass``
-pole_length         nominal model ``L``                 ``plant.pole_length``
-friction_scale      1 (a common factor)                 plant ``Fc``, ``Fs``, ``Fv`` together
-coulomb             scenario ``Fc``                     ``friction.coulomb``
-static              scenario ``Fs``                     ``friction.static``
-viscous             scenario ``Fv``                     ``friction.viscous``
-stribeck_velocity   scenario ``vs``                     ``friction.stribeck_velocity``
-noise_std           scenario noise std (all 4 states)   ``noise_std`` (relative only)
-disturbance_std     scenario torque std                 ``disturbance_std``
-initial_angle       (absolute only), rad                ``initial_state[2]``
-==================  ==================================  ==========================================
+default mode. A distribution whose support leaves the physical range of its parameter (a
+negative mass, a negative std) is refused.
 
 Mismatch is plant-only: the controller gain, the filter and ``params.nominal`` keep the nominal
 model. Friction ageing changes the plant's friction only: ``params.model_compensator`` keeps the
-coefficients it was built with (a stale model, as in practice). Defaults (:data:`DEFAULTS`,
-issue 3): ``M``, ``m`` x U(0.9, 1.1), ``L`` x U(0.95, 1.05), ``Fc``, ``Fs``, ``Fv`` each
-x U(0.7, 2.0) independently, noise and disturbance std x U(0.5, 2), initial pole angle
-U(-0.05, 0.05) rad, ``stribeck_velocity`` and ``friction_scale`` not sampled.
+coefficients it was built with (a stale model, as in practice). Each plant has a default
+distribution (:meth:`jaxftc.plants.Plant.default_distribution`; the cart-pole's: ``M``, ``m`` x
+U(0.9, 1.1), ``L`` x U(0.95, 1.05), ``Fc``, ``Fs``, ``Fv`` each x U(0.7, 2.0) independently,
+noise and disturbance std x U(0.5, 2), initial pole angle U(-0.05, 0.05) rad); every other
+parameter keeps the scenario's value.
 
-Each parameter draws from its own key, ``fold_in(key, index in PARAMETERS)``: changing the
-distribution of one parameter does not change the draws of the others.
+Each parameter draws from its own key, ``fold_in(key, j)`` with ``j`` its position in
+:func:`parameters` (the plant's default entries first, in its order, then the others):
+changing the distribution of one parameter does not change the draws of the others.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -71,8 +71,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import plants as _plants
 from .rollout import ClosedLoop
-from .scenario import ScenarioError
+from .scenario import DEFAULT_PLANT, ScenarioError
 
 FAMILIES = ("fixed", "uniform", "normal", "lognormal", "truncated", "scenario")
 
@@ -84,6 +85,12 @@ _FAMILY_KEYS = {
     "truncated": ("mean", "std", "low", "high"),
     "scenario": (),
 }
+
+NAMESPACES = ("plant", "friction", "initial")
+"""Prefixes of parameter names, also accepted as sub-tables (``[montecarlo.plant]``)."""
+
+FRICTION_SCALED = ("friction.coulomb", "friction.static", "friction.viscous")
+"""The plant friction coefficients that ``friction_scale`` multiplies (friction ageing)."""
 
 
 @dataclass(frozen=True)
@@ -97,39 +104,39 @@ class ParameterInfo:
     default_relative: bool
 
 
-PARAMETERS: dict[str, ParameterInfo] = {
-    "cart_mass": ParameterInfo(
-        "plant cart mass M", "kg", "positive", ("relative", "absolute"), True
-    ),
-    "pole_mass": ParameterInfo(
-        "plant pole mass m", "kg", "positive", ("relative", "absolute"), True
-    ),
-    "pole_length": ParameterInfo(
-        "plant pole length L", "m", "positive", ("relative", "absolute"), True
-    ),
-    "friction_scale": ParameterInfo(
-        "common factor on the plant's Fc, Fs, Fv", "1", "nonnegative", ("relative",), True
-    ),
-    "coulomb": ParameterInfo(
-        "plant Coulomb friction Fc", "N", "nonnegative", ("relative", "absolute"), True
-    ),
-    "static": ParameterInfo(
-        "plant breakaway friction Fs", "N", "nonnegative", ("relative", "absolute"), True
-    ),
-    "viscous": ParameterInfo(
-        "plant viscous friction Fv", "N s/m", "nonnegative", ("relative", "absolute"), True
-    ),
+_BOTH = ("relative", "absolute")
+_FRICTION = {
+    "coulomb": ParameterInfo("plant Coulomb friction Fc", "N", "nonnegative", _BOTH, True),
+    "static": ParameterInfo("plant breakaway friction Fs", "N", "nonnegative", _BOTH, True),
+    "viscous": ParameterInfo("plant viscous friction Fv", "N s/m", "nonnegative", _BOTH, True),
     "stribeck_velocity": ParameterInfo(
-        "plant Stribeck velocity vs", "m/s", "positive", ("relative", "absolute"), True
+        "plant Stribeck velocity vs", "m/s", "positive", _BOTH, True
     ),
-    "noise_std": ParameterInfo(
-        "measurement noise std (all states)", "1", "nonnegative", ("relative",), True
-    ),
-    "disturbance_std": ParameterInfo(
-        "pivot torque std", "N m", "nonnegative", ("relative", "absolute"), True
-    ),
-    "initial_angle": ParameterInfo("initial pole angle", "rad", "real", ("absolute",), False),
+    "offset": ParameterInfo("plant friction offset force", "N", "real", _BOTH, True),
 }
+
+
+def parameters(plant: str | _plants.Plant = DEFAULT_PLANT) -> dict[str, ParameterInfo]:
+    """Every parameter a distribution over ``plant`` can address, in draw-key order."""
+    plant = _plants.get(plant)
+    out: dict[str, ParameterInfo] = {}
+    for q in plant.parameters:
+        support = "nonnegative" if q.nonnegative else "positive"
+        out[f"plant.{q.name}"] = ParameterInfo(f"plant {q.doc}", q.unit, support, _BOTH, True)
+    out["friction_scale"] = ParameterInfo(
+        "common factor on the plant's Fc, Fs, Fv", "1", "nonnegative", ("relative",), True
+    )
+    out.update({f"friction.{k}": v for k, v in _FRICTION.items()})
+    out["noise_std"] = ParameterInfo(
+        "measurement noise std (all states)", "1", "nonnegative", ("relative",), True
+    )
+    out["disturbance_std"] = ParameterInfo("disturbance std", "", "nonnegative", _BOTH, True)
+    for st in plant.states:
+        out[f"initial.{st.name}"] = ParameterInfo(
+            f"initial {st.name}", st.unit, "real", ("absolute",), False
+        )
+    first = [k for k in plant.default_distribution() if k in out]
+    return {k: out[k] for k in first + [k for k in out if k not in first]}
 
 
 @dataclass(frozen=True)
@@ -153,7 +160,9 @@ class ParameterDistribution:
     sigma: float | None = None
 
     @classmethod
-    def from_value(cls, name: str, spec: Any, field: str | None = None) -> ParameterDistribution:
+    def from_value(
+        cls, name: str, spec: Any, field: str | None = None, plant=DEFAULT_PLANT
+    ) -> ParameterDistribution:
         """Parse and validate one entry (a table, or a bare number meaning ``fixed``).
 
         Raises:
@@ -161,11 +170,12 @@ class ParameterDistribution:
                 the rule.
         """
         field = field or f"montecarlo.{name}"
-        if name not in PARAMETERS:
+        known = parameters(plant)
+        if name not in known:
             raise ScenarioError(
-                f"{field}: unknown parameter {name!r} (allowed: {', '.join(PARAMETERS)})"
+                f"{field}: unknown parameter {name!r} (allowed: {', '.join(known)})"
             )
-        info = PARAMETERS[name]
+        info = known[name]
         if _is_number(spec):
             spec = {"family": "fixed", "value": spec}
         if not isinstance(spec, Mapping):
@@ -203,11 +213,10 @@ class ParameterDistribution:
                 raise ScenarioError(f"{field}.{key} = {v!r}: must be a finite number")
             numbers[key] = float(v)
         dist = cls(family, relative, **numbers)
-        dist._check(name, field)
+        dist._check(name, field, info.support)
         return dist
 
-    def _check(self, name: str, field: str) -> None:
-        support = PARAMETERS[name].support
+    def _check(self, name: str, field: str, support: str) -> None:
         bound = {"positive": "> 0", "nonnegative": ">= 0", "real": "finite"}[support]
 
         def ok(x: float) -> bool:
@@ -276,65 +285,79 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _uniform(low: float, high: float, relative: bool = True) -> ParameterDistribution:
-    return ParameterDistribution("uniform", relative, low=low, high=high)
-
-
-DEFAULTS: dict[str, ParameterDistribution] = {
-    "cart_mass": _uniform(0.9, 1.1),
-    "pole_mass": _uniform(0.9, 1.1),
-    "pole_length": _uniform(0.95, 1.05),
-    "friction_scale": ParameterDistribution("fixed", True, value=1.0),
-    "coulomb": _uniform(0.7, 2.0),
-    "static": _uniform(0.7, 2.0),
-    "viscous": _uniform(0.7, 2.0),
-    "stribeck_velocity": ParameterDistribution("scenario", True),
-    "noise_std": _uniform(0.5, 2.0),
-    "disturbance_std": _uniform(0.5, 2.0),
-    "initial_angle": _uniform(-0.05, 0.05, relative=False),
-}
-"""The distribution of issue 3 (see the module docstring)."""
+def flatten(table: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A ``[montecarlo]`` table with its sub-tables (``[montecarlo.plant]``) as dotted names."""
+    out: dict[str, Any] = {}
+    for key, value in (table or {}).items():
+        if key in NAMESPACES and isinstance(value, Mapping) and "family" not in value:
+            for sub, entry in value.items():
+                out[f"{key}.{sub}"] = entry
+        else:
+            out[key] = value
+    return out
 
 
 @dataclass(frozen=True)
 class Distribution:
-    """A validated scenario distribution: one :class:`ParameterDistribution` per parameter.
+    """A validated scenario distribution over one plant: one :class:`ParameterDistribution` per
+    parameter of :func:`parameters`.
 
     Frozen and hashable, so it can be a static argument of ``jax.jit``. Build it with
-    :meth:`from_table`; ``Distribution()`` is :data:`DEFAULTS`.
+    :meth:`from_table`; ``Distribution()`` is the cart-pole's default.
     """
 
-    parameters: tuple[tuple[str, ParameterDistribution], ...] = tuple(DEFAULTS.items())
+    parameters: tuple[tuple[str, ParameterDistribution], ...] = ()
+    plant: str = DEFAULT_PLANT
+
+    def __post_init__(self):
+        if not self.parameters:
+            default = Distribution.from_table(plant=self.plant).parameters
+            object.__setattr__(self, "parameters", default)
 
     @classmethod
     def from_table(
-        cls, table: Mapping[str, Any] | None = None, ignore: Iterable[str] = (), prefix="montecarlo"
+        cls,
+        table: Mapping[str, Any] | None = None,
+        ignore=(),
+        prefix="montecarlo",
+        plant: str | _plants.Plant = DEFAULT_PLANT,
     ) -> Distribution:
         """Validated distribution from a ``[montecarlo]``-style table.
 
         Args:
-            table: maps parameter names to entries (tables or bare numbers); missing
-                parameters keep their :data:`DEFAULTS`.
+            table: maps parameter names to entries (tables or bare numbers; sub-tables
+                ``plant``, ``friction``, ``initial`` are read as dotted names); missing
+                parameters keep the plant's default distribution.
             ignore: keys of the table that are not parameters (a tool's own settings, such
                 as ``runs``); every other unknown key is an error.
             prefix: table name used in error messages.
+            plant: the plant the distribution is over (a name or a Plant).
 
         Raises:
             ScenarioError: one line naming the field, the value and the rule.
         """
-        entries = dict(DEFAULTS)
+        model = _plants.get(plant)
+        known = parameters(model)
+        defaults = model.default_distribution()
+        entries = {
+            n: ParameterDistribution.from_value(
+                n, defaults.get(n, {"family": "scenario"}), f"{model.name} default {n}", model
+            )
+            for n in known
+        }
         skip = set(ignore)
-        for name, spec in (table or {}).items():
+        for name, spec in flatten(table).items():
             if name in skip:
                 continue
-            if name not in PARAMETERS:
+            if name not in known:
                 raise ScenarioError(
-                    f"{prefix}.{name}: unknown parameter (allowed: {', '.join(PARAMETERS)}"
+                    f"{prefix}.{name}: unknown parameter (allowed for plant {model.name}: "
+                    f"{', '.join(known)}"
                     + (f"; settings: {', '.join(sorted(skip))}" if skip else "")
                     + ")"
                 )
-            entries[name] = ParameterDistribution.from_value(name, spec, f"{prefix}.{name}")
-        return cls(tuple((n, entries[n]) for n in PARAMETERS))
+            entries[name] = ParameterDistribution.from_value(name, spec, f"{prefix}.{name}", model)
+        return cls(tuple((n, entries[n]) for n in known), model.name)
 
     def __getitem__(self, name: str) -> ParameterDistribution:
         return dict(self.parameters)[name]
@@ -345,13 +368,14 @@ class Distribution:
         return tuple(n for n, d in self.parameters if d.family not in ("fixed", "scenario"))
 
     def replace(self, **entries: Any) -> Distribution:
-        """Copy with some entries replaced (tables, numbers or ParameterDistribution)."""
+        """Copy with some entries replaced (tables, numbers or ParameterDistribution); names
+        with dots are passed as ``**{"plant.cart_mass": ...}``."""
         table = {
             n: (d.to_dict() if isinstance(d, ParameterDistribution) else d)
             for n, d in entries.items()
         }
         current = {n: d.to_dict() for n, d in self.parameters}
-        return Distribution.from_table({**current, **table})
+        return Distribution.from_table({**current, **table}, plant=self.plant)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (TOML/JSON-ready; :meth:`from_table` reads it back)."""
@@ -363,11 +387,11 @@ def draw(dist: Distribution, key: Array, dtype=jnp.float32) -> dict[str, Array]:
 
     Args:
         dist: the distribution.
-        key: PRNG key; parameter ``j`` of :data:`PARAMETERS` uses ``fold_in(key, j)``.
+        key: PRNG key; parameter ``j`` of :func:`parameters` uses ``fold_in(key, j)``.
         dtype: floating dtype of the draws (drawn in float32, then cast).
 
     Returns:
-        ``{name: scalar}`` in :data:`PARAMETERS` order.
+        ``{name: scalar}`` in :func:`parameters` order.
     """
     out = {}
     for j, (name, d) in enumerate(dist.parameters):
@@ -403,28 +427,30 @@ def sample(dist: Distribution, loop: ClosedLoop, key: Array) -> tuple[ClosedLoop
             return reference
         return draws[name] * reference if dist[name].relative else draws[name]
 
-    nominal = p.nominal
     plant_params = p.plant._replace(
         **{
-            name: (value(name, getattr(nominal, name)) if name in draws else getattr(p.plant, name))
-            for name in ("cart_mass", "pole_mass", "pole_length")
+            name: value(f"plant.{name}", getattr(p.nominal, name))
+            for name in p.plant._fields
+            if f"plant.{name}" in draws
         }
     )
     common = draws.get("friction_scale", jnp.ones((), dtype))
     fr = p.friction
     friction = fr._replace(
-        coulomb=common * value("coulomb", fr.coulomb),
-        static=common * value("static", fr.static),
-        viscous=common * value("viscous", fr.viscous),
-        stribeck_velocity=value("stribeck_velocity", fr.stribeck_velocity),
+        coulomb=common * value("friction.coulomb", fr.coulomb),
+        static=common * value("friction.static", fr.static),
+        viscous=common * value("friction.viscous", fr.viscous),
+        stribeck_velocity=value("friction.stribeck_velocity", fr.stribeck_velocity),
     )
     noise_std = p.noise_std * draws["noise_std"] if "noise_std" in draws else p.noise_std
     initial_state = p.initial_state
-    if "initial_angle" in draws:
-        initial_state = initial_state.at[2].set(draws["initial_angle"])
+    for j, state in enumerate(loop.config.plant.state_names):
+        if f"initial.{state}" in draws:
+            initial_state = initial_state.at[j].set(draws[f"initial.{state}"])
     new = loop.replace(
         plant=plant_params,
         friction=friction,
+        friction_offset=value("friction.offset", p.friction_offset),
         noise_std=noise_std,
         disturbance_std=value("disturbance_std", p.disturbance_std),
         initial_state=initial_state,
@@ -441,7 +467,7 @@ def friction_scale(dist: Distribution, draws: Mapping[str, Any]) -> Any:
     """
     common = draws.get("friction_scale", 1.0)
     factors = []
-    for name in ("coulomb", "static", "viscous"):
+    for name in FRICTION_SCALED:
         d = dist[name]
         if d.family == "scenario":
             factors.append(1.0)
@@ -455,56 +481,13 @@ def friction_scale(dist: Distribution, draws: Mapping[str, Any]) -> Any:
 
 
 __all__ = [
-    "DEFAULTS",
     "FAMILIES",
-    "PARAMETERS",
     "Distribution",
     "ParameterDistribution",
     "ParameterInfo",
     "draw",
+    "flatten",
     "friction_scale",
+    "parameters",
     "sample",
 ]
-
-
-RUN_SETTINGS = {
-    "duration": ("simulation.duration", 20.0, False, False),
-    "switch_on": ("compensator.switch_on", 0.0, True, False),
-    "divergence_angle": ("simulation.divergence_angle", 1.0, False, True),
-    "divergence_position": ("simulation.divergence_position", 5.0, False, True),
-}
-"""Keys of ``[montecarlo]`` that say what a Monte Carlo run *is* (every tool sampling the
-distribution applies them the same way): key -> (scenario field, default, zero allowed, inf
-allowed). Defaults (issue 3): 20 s, compensation from t = 0, diverged past 1 rad or 5 m."""
-
-SETTINGS = ("runs", "chunk_size", "seed", *RUN_SETTINGS, "envelope_runs", "envelope_samples")
-"""Keys of ``[montecarlo]`` that are settings, not parameter distributions (the Monte Carlo
-tool's own are ``runs``, ``chunk_size``, ``seed`` and ``envelope_*``)."""
-
-
-def monte_carlo_scenario(scenario, table: Mapping[str, Any] | None):
-    """The scenario of a Monte Carlo run and the distribution, from a raw ``[montecarlo]`` table.
-
-    Applies :data:`RUN_SETTINGS` to ``scenario`` and parses every other key but
-    :data:`SETTINGS` as a parameter distribution.
-
-    Returns:
-        ``(scenario, distribution)``.
-
-    Raises:
-        ScenarioError: one line naming ``montecarlo.<key>``, the value and the rule.
-    """
-    table = dict(table or {})
-    overrides = {}
-    for key, (field, default, zero, inf) in RUN_SETTINGS.items():
-        value = table.get(key, default)
-        rule = (">= 0" if zero else "> 0") + (" (inf allowed)" if inf else "")
-        ok = _is_number(value)
-        if ok:
-            value = float(value)
-            ok = not math.isnan(value) and (inf or math.isfinite(value))
-            ok = ok and (value >= 0 if zero else value > 0)
-        if not ok:
-            raise ScenarioError(f"montecarlo.{key} = {value!r}: must be a number {rule}")
-        overrides[field] = value
-    return scenario.with_overrides(overrides), Distribution.from_table(table, ignore=SETTINGS)

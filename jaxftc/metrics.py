@@ -65,7 +65,9 @@ def accumulate(
         tracking_sq_before=acc.tracking_sq_before + b * tracking_error**2,
         estimate_sq=acc.estimate_sq + w * estimate_error**2,
         model_estimate_sq=acc.model_estimate_sq + w * model_estimate_error**2,
-        max_abs_excursion=jnp.maximum(acc.max_abs_excursion, jnp.where(in_window, abs_excursion, 0.0)),
+        max_abs_excursion=jnp.maximum(
+            acc.max_abs_excursion, jnp.where(in_window, abs_excursion, 0.0)
+        ),
         control_sq=acc.control_sq + w * control**2,
         max_abs_excursion_run=jnp.maximum(acc.max_abs_excursion_run, abs_excursion),
     )

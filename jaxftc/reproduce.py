@@ -18,6 +18,7 @@ import numpy as np
 
 from .compensators import KINDS
 
+
 def claims_text(plant) -> dict[str, str]:
     """The paper's claims (Figs. 4-6) in words, with ``plant``'s excursion and its bound."""
     out = {

@@ -5,9 +5,10 @@ feedback + compensator, sampled-data, rolled out with ``lax.scan``, for any
 :func:`build` turns a validated :class:`~jaxftc.scenario.Scenario` into a :class:`ClosedLoop`
 pytree: its leaves are every float of the scenario (plant and nominal parameters, friction,
 filter gains, feedback gain, noise levels, ...) and its static part is what changes shapes or
-code paths (the plant, model choices, number of steps, substeps). :func:`rollout` ``(loop, key)`` is pure: it
-compiles once per static part, ``vmap``s over keys and over any leaf, and is differentiable with
-respect to every leaf (use ``friction.smoothing > 0`` for gradients through the friction).
+code paths (the plant, model choices, number of steps, substeps). :func:`rollout`
+``(loop, key)`` is pure: it compiles once per static part, ``vmap``s over keys and over any
+leaf, and is differentiable with respect to every leaf (use ``friction.smoothing > 0`` for
+gradients through the friction).
 
 Timing, per sample ``k`` (``t_k = k T``): measure ``x_k + noise``; ``u_k = sat(-K (x_meas -
 x_ref) + F_comp)`` with the filter's estimate from the samples before ``k`` (``sat`` clips to
@@ -236,7 +237,9 @@ def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> 
     n = cfg.plant.n_states
     x, z = w[:n], w[n]
     f = plant_friction(cfg, p, x, z)
-    dz = friction.friction_state_rate(cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction)
+    dz = friction.friction_state_rate(
+        cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction
+    )
     return (*cfg.plant.vector_field(x, u, f, d, p.plant), dz)
 
 

@@ -64,8 +64,8 @@ class Friction:
 
 @dataclass(frozen=True)
 class Filter:
-    forgetting_factor: float = _pos(12.0, "beta, 1/s (paper)")
-    bandwidth: float = _pos(8.8, "lambda of the low-pass filters 1/(s+lambda), rad/s (paper)")
+    forgetting_factor: float = _pos(12.0, "beta, 1/s (the paper: 12)")
+    bandwidth: float = _pos(8.8, "lambda of the low-pass 1/(s+lambda), rad/s (the paper: 8.8)")
     initial_covariance: float = _pos(1.0, "P0")
     max_covariance: float = _pos(math.inf, "upper bound on P (inf = none)", allow_inf=True)
 
@@ -354,12 +354,15 @@ def _split_key(dotted: str) -> tuple[str, str]:
 
 def parse_override(text: str) -> tuple[str, Any]:
     """``'section.key=value'`` -> ``('section.key', value)``; the value is read as TOML, and
-    as a bare string when it is not valid TOML (so ``friction.model=lugre`` works)."""
+    as a bare string when it is not valid TOML (so ``friction.model=lugre`` works). A tool's
+    section may have deeper keys (``montecarlo.plant.cart_mass=...``)."""
     if "=" not in text:
         raise ScenarioError(f"override {text!r} must look like section.key=value")
     key, raw = text.split("=", 1)
     key, raw = key.strip(), raw.strip()
-    _split_key(key)
+    parts = key.split(".")
+    if len(parts) < 2 or not all(parts):
+        raise ScenarioError(f"override key {key!r} must be section.key, e.g. filter.bandwidth")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -457,10 +460,11 @@ def load(
     own = []
     for text in overrides:
         key, value = parse_override(text)
-        section, name = _split_key(key)
+        section, name = key.split(".", 1)
         if section in extra_names:
             extras.setdefault(section, {})[name] = value
         else:
+            _split_key(key)
             own.append((key, value))
     if own:
         scenario = scenario.with_overrides(dict(own))

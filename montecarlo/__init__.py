@@ -14,4 +14,5 @@ directory, atomic chunk files, resume), :mod:`~montecarlo.stats` (intervals),
 
 from .config import MonteCarloConfig as MonteCarloConfig
 from .config import from_tables as from_tables
+from .config import monte_carlo_scenario as monte_carlo_scenario
 from .runner import run as run

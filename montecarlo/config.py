@@ -11,15 +11,15 @@ chunk_size           256     runs per compiled chunk (rounded up to a multiple o
 seed                 (sim.)  root PRNG seed; default ``simulation.seed``
 duration             20.0    horizon, s (sets ``simulation.duration``)
 switch_on            0.0     compensation on from, s (sets ``compensator.switch_on``)
-divergence_angle     1.0     |pole angle| past which a run is diverged, rad
-divergence_position  5.0     |cart position| past which a run is diverged, m
+state_limit          (plant) |state| past which a run is diverged, per state (the plant's
+                             ``divergence_limits``; cart-pole: 5 m and 1 rad)
 envelope_runs        256     runs recorded (decimated) for the friction-error envelope plot
 envelope_samples     200     time samples of that envelope
 ==================== ======= ===============================================================
 
-``duration``, ``switch_on`` and the two divergence limits are applied to the scenario (they are
-what the Monte Carlo runs); the metrics window follows ``[metrics]`` (default: from switch-on to
-the end).
+``duration``, ``switch_on`` and ``state_limit`` are applied to the scenario (they are what the
+Monte Carlo runs, and what ``jaxftc tune`` optimises over: :func:`monte_carlo_scenario`); the
+metrics window follows ``[metrics]`` (default: from switch-on to the end).
 """
 
 from __future__ import annotations
@@ -30,9 +30,49 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from jaxftc import Scenario, ScenarioError
-from jaxftc.distribution import SETTINGS, Distribution, monte_carlo_scenario
+from jaxftc import Scenario
+from jaxftc.distribution import Distribution
+from jaxftc.fields import STATES, coerce, integer, spec
 from jaxftc.scenario import toml_value as _toml_value
+
+RUN_SETTINGS = {
+    "duration": ("simulation.duration", spec(20.0, float, low=0.0, low_open=True)),
+    "switch_on": ("compensator.switch_on", spec(0.0, float, low=0.0)),
+    "state_limit": (
+        "simulation.state_limit",
+        spec(None, tuple, low=0.0, low_open=True, length=STATES, allow_inf=True),
+    ),
+}
+"""Keys of ``[montecarlo]`` that say what a Monte Carlo run *is* (every tool sampling the
+distribution applies them the same way): key -> (scenario field, rule). Defaults: 20 s,
+compensation from t = 0, the plant's divergence limits."""
+
+SETTINGS = ("runs", "chunk_size", "seed", *RUN_SETTINGS, "envelope_runs", "envelope_samples")
+"""Keys of ``[montecarlo]`` that are settings, not parameter distributions."""
+
+
+def monte_carlo_scenario(scenario: Scenario, table: Mapping[str, Any] | None):
+    """The scenario of a Monte Carlo run and the distribution, from a raw ``[montecarlo]`` table.
+
+    Applies :data:`RUN_SETTINGS` to ``scenario`` and parses every other key but
+    :data:`SETTINGS` as a parameter distribution over the scenario's plant.
+
+    Returns:
+        ``(scenario, distribution)``.
+
+    Raises:
+        ScenarioError: one line naming ``montecarlo.<key>``, the value and the rule.
+    """
+    table = dict(table or {})
+    plant = scenario.plant_model
+    defaults = {"state_limit": list(plant.divergence_limits)}
+    overrides = {}
+    for key, (field, rule) in RUN_SETTINGS.items():
+        value = table.get(key, defaults.get(key, rule.default))
+        overrides[field] = coerce(f"montecarlo.{key}", value, rule.metadata, plant.n_states)
+    overrides = {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
+    distribution = Distribution.from_table(table, ignore=SETTINGS, plant=plant)
+    return scenario.with_overrides(overrides), distribution
 
 
 @dataclass(frozen=True)
@@ -59,8 +99,7 @@ class MonteCarloConfig:
             "seed": self.seed,
             "duration": sim.duration,
             "switch_on": self.scenario.compensator.switch_on,
-            "divergence_angle": sim.divergence_angle,
-            "divergence_position": sim.divergence_position,
+            "state_limit": list(sim.state_limit),
             "envelope_runs": self.envelope_runs,
             "envelope_samples": self.envelope_samples,
         }
@@ -79,19 +118,12 @@ class MonteCarloConfig:
             lines.append(f"{key} = {_toml_value(value)}")
         for name, entry in self.distribution.to_dict().items():
             inner = ", ".join(f"{k} = {_toml_value(v)}" for k, v in entry.items())
-            lines.append(f"{name} = {{ {inner} }}")
+            lines.append(f"{_toml_value(name)} = {{ {inner} }}")
         return "\n".join(lines) + "\n"
 
 
 def _int(table: Mapping[str, Any], key: str, default: int, low: int) -> int:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
-    if isinstance(value, float) and not value.is_integer():
-        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
-    if value < low:
-        raise ScenarioError(f"montecarlo.{key} = {value!r}: must be an integer >= {low}")
-    return int(value)
+    return integer(table, key, default, low, "montecarlo")
 
 
 def from_tables(
@@ -139,4 +171,12 @@ def same(a: MonteCarloConfig, b: MonteCarloConfig) -> bool:
     return a.to_dict() == b.to_dict()
 
 
-__all__ = ["SETTINGS", "MonteCarloConfig", "from_tables", "from_toml_file", "same"]
+__all__ = [
+    "RUN_SETTINGS",
+    "SETTINGS",
+    "MonteCarloConfig",
+    "from_tables",
+    "from_toml_file",
+    "monte_carlo_scenario",
+    "same",
+]

@@ -24,16 +24,17 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import jaxftc
+from jaxftc.compensators import KINDS as COMPENSATORS
+from jaxftc.compensators import selectors
 from jaxftc.distribution import Distribution, sample
 
-COMPENSATORS = ("none", "nlga", "model", "oracle")  # order of jaxftc.compensators.KINDS
 METRICS = (
     "tracking_rmse",
     "friction_estimate_rmse",
     "model_friction_estimate_rmse",
-    "max_abs_angle",
+    "max_abs_excursion",
     "control_effort",
-    "max_abs_angle_run",
+    "max_abs_excursion_run",
 )
 STATUSES = ("ok", "diverged", "nonfinite")
 
@@ -43,8 +44,8 @@ class ChunkResult(NamedTuple):
 
     index: np.ndarray  # (c,) int64
     draws: dict  # name -> (c,)
-    metrics: dict  # name -> (c, 4) over COMPENSATORS
-    status: np.ndarray  # (c, 4) int8 over COMPENSATORS, codes of STATUSES
+    metrics: dict  # name -> (c, k) over COMPENSATORS
+    status: np.ndarray  # (c, k) int8 over COMPENSATORS, codes of STATUSES
 
 
 def run_keys(root_key, index):
@@ -57,11 +58,11 @@ def paired_run(dist: Distribution, loop: jaxftc.ClosedLoop, root_key, index):
     """Draw run ``index``'s scenario and run every compensator on it with the same noise.
 
     Returns:
-        ``(draws, metrics)``; each metric has shape ``(4,)`` over :data:`COMPENSATORS`.
+        ``(draws, metrics)``; each metric has shape ``(k,)`` over :data:`COMPENSATORS`.
     """
     k_sample, k_noise = run_keys(root_key, index)
     sampled, draws = sample(dist, loop, k_sample)
-    hots = jnp.eye(4, dtype=loop.params.sample_time.dtype)
+    hots = selectors(COMPENSATORS, loop.params.sample_time.dtype)
 
     def one(hot):
         return jaxftc.rollout_metrics(sampled.replace(compensator=hot), k_noise)
@@ -70,8 +71,13 @@ def paired_run(dist: Distribution, loop: jaxftc.ClosedLoop, root_key, index):
 
 
 def status_codes(metrics) -> jax.Array:
-    """0 ok, 1 diverged, 2 non-finite (which takes precedence)."""
-    return jnp.where(metrics.nonfinite, 2, jnp.where(metrics.diverged, 1, 0)).astype(jnp.int8)
+    """Codes of :data:`STATUSES`: ok, diverged, non-finite (which takes precedence)."""
+    code = {s: i for i, s in enumerate(STATUSES)}
+    return jnp.where(
+        metrics.nonfinite,
+        code["nonfinite"],
+        jnp.where(metrics.diverged, code["diverged"], code["ok"]),
+    ).astype(jnp.int8)
 
 
 class Engine:
@@ -157,7 +163,7 @@ def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int):
     n = loop.config.n_steps
     every = max(d for d in range(1, max(n // samples, 1) + 1) if n % d == 0)
     loop = loop.with_config(noise_stream="per_step")
-    hots = jnp.eye(4, dtype=loop.params.sample_time.dtype)[1:3]  # nlga, model
+    hots = selectors(("nlga", "model"), loop.params.sample_time.dtype)
 
     def one(index):
         k_sample, k_noise = run_keys(jax.random.key(seed), index)

@@ -23,11 +23,13 @@ from . import stats
 from .config import MonteCarloConfig
 from .engine import COMPENSATORS, METRICS, STATUSES, ChunkResult
 
-SUMMARY_METRICS = ("tracking_rmse", "friction_estimate_rmse", "max_abs_angle", "control_effort")
+OK, DIVERGED, NONFINITE = (STATUSES.index(s) for s in ("ok", "diverged", "nonfinite"))
+
+SUMMARY_METRICS = ("tracking_rmse", "friction_estimate_rmse", "max_abs_excursion", "control_effort")
 
 
 def applied_estimate_rmse(result: ChunkResult) -> np.ndarray:
-    """(n, 4) RMSE of the friction estimate each compensator applies (see module docstring)."""
+    """(n, k) RMSE of the friction estimate each compensator applies (see module docstring)."""
     out = result.metrics["friction_estimate_rmse"].copy()
     j = COMPENSATORS.index("model")
     out[:, j] = result.metrics["model_friction_estimate_rmse"][:, j]
@@ -99,7 +101,7 @@ def ageing(cfg: MonteCarloConfig, result: ChunkResult, bins: int = 6) -> dict[st
         "compensators": {},
     }
     for j, c in enumerate(COMPENSATORS):
-        ok = result.status[:, j] == 0
+        ok = result.status[:, j] == OK
         y = result.metrics["tracking_rmse"][:, j]
         med = [
             float(np.median(y[ok & (which == b)])) if np.any(ok & (which == b)) else math.nan
@@ -120,13 +122,13 @@ def summary(cfg: MonteCarloConfig, result: ChunkResult) -> dict[str, Any]:
     n = result.index.size
     per: dict[str, Any] = {}
     for j, c in enumerate(COMPENSATORS):
-        ok = result.status[:, j] == 0
+        ok = result.status[:, j] == OK
         failed = int(n - ok.sum())
         entry: dict[str, Any] = {
             "runs": n,
             "ok": int(ok.sum()),
-            "diverged": int(np.sum(result.status[:, j] == 1)),
-            "nonfinite": int(np.sum(result.status[:, j] == 2)),
+            "diverged": int(np.sum(result.status[:, j] == DIVERGED)),
+            "nonfinite": int(np.sum(result.status[:, j] == NONFINITE)),
             "failure_rate": failed / n,
             "failure_rate_ci": stats.wilson(failed, n),
         }
@@ -137,7 +139,7 @@ def summary(cfg: MonteCarloConfig, result: ChunkResult) -> dict[str, Any]:
     a = COMPENSATORS.index("nlga")
     for other in ("model", "none"):
         b = COMPENSATORS.index(other)
-        both = (result.status[:, a] == 0) & (result.status[:, b] == 0)
+        both = (result.status[:, a] == OK) & (result.status[:, b] == OK)
         pairs[f"nlga-{other}"] = {
             m: stats.paired(_metric(result, m)[both, a], _metric(result, m)[both, b])
             for m in SUMMARY_METRICS
@@ -176,27 +178,33 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
         atomic_write_bytes(directory / name, buf.getvalue())
         written.append(name)
 
+    plant = cfg.scenario.plant_model
+    y_unit, f_unit = plant.output_unit, plant.input_unit
     for metric, name, label in [
-        ("tracking_rmse", "ecdf_tracking_rmse.png", "tracking RMSE (m)"),
-        ("friction_estimate_rmse", "ecdf_friction_estimate_rmse.png", "friction-estimate RMSE (N)"),
+        ("tracking_rmse", "ecdf_tracking_rmse.png", f"tracking RMSE ({y_unit})"),
+        (
+            "friction_estimate_rmse",
+            "ecdf_friction_estimate_rmse.png",
+            f"friction-estimate RMSE ({f_unit})",
+        ),
     ]:
         fig, ax = plt.subplots(figsize=(6, 4))
         values = _metric(result, metric)
         for j, c in enumerate(COMPENSATORS):
-            x = np.sort(values[result.status[:, j] == 0, j])
+            x = np.sort(values[result.status[:, j] == OK, j])
             if x.size:
                 ax.step(
                     x, np.arange(1, x.size + 1) / x.size, where="post", color=colors[c], label=c
                 )
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of runs")
-        ax.set_title(f"ECDF over {result.index.size} runs")
+        ax.set_title(f"{plant.title}: ECDF over {result.index.size} runs")
         ax.grid(alpha=0.3)
         ax.legend()
         save(fig, name)
 
     a, b = COMPENSATORS.index("nlga"), COMPENSATORS.index("model")
-    both = (result.status[:, a] == 0) & (result.status[:, b] == 0)
+    both = (result.status[:, a] == OK) & (result.status[:, b] == OK)
     diff = result.metrics["tracking_rmse"][:, a] - result.metrics["tracking_rmse"][:, b]
     names = [n for n in result.draws if np.ptp(result.draws[n]) > 0]
     if names:
@@ -208,7 +216,7 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
             ax.axhline(0, color="k", lw=0.8)
             rel = cfg.distribution[name].relative
             ax.set_xlabel(f"{name} ({'x nominal' if rel else 'value'})")
-            ax.set_ylabel("nlga - model tracking RMSE (m)")
+            ax.set_ylabel(f"nlga - model tracking RMSE ({y_unit})")
         for ax in list(axes.flat)[len(names) :]:
             ax.axis("off")
         fig.suptitle("Sensitivity: paired difference against each sampled parameter")
@@ -222,7 +230,7 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
         mids = 0.5 * (edges[1:] + edges[:-1])
         which = np.clip(np.digitize(scale, edges[1:-1]), 0, 7)
         for j, c in enumerate(COMPENSATORS):
-            ok = result.status[:, j] == 0
+            ok = result.status[:, j] == OK
             y = result.metrics["tracking_rmse"][:, j]
             q = np.array(
                 [
@@ -235,7 +243,7 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
             ax.plot(mids, q[:, 1], "o-", color=colors[c], label=c)
             ax.fill_between(mids, q[:, 0], q[:, 2], color=colors[c], alpha=0.15)
         ax.set_xlabel("friction ageing factor (geometric mean of Fc, Fs, Fv factors)")
-        ax.set_ylabel("tracking RMSE (m): median, 25-75 %")
+        ax.set_ylabel(f"tracking RMSE ({y_unit}): median, 25-75 %")
         ax.set_title("Friction ageing: the model-based compensator keeps nominal Fc, Fv")
         ax.grid(alpha=0.3)
         ax.legend()
@@ -251,7 +259,7 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
                 ax.plot(time, med, color=colors[c], label=f"{c}: median")
                 ax.fill_between(time, lo, hi, color=colors[c], alpha=0.2, label=f"{c}: 5-95 %")
         ax.set_xlabel("time (s)")
-        ax.set_ylabel("friction estimate - true friction (N)")
+        ax.set_ylabel(f"friction estimate - true friction ({f_unit})")
         ax.set_title(f"Friction-estimate error over time ({nlga.shape[0]} runs)")
         ax.grid(alpha=0.3)
         ax.legend()

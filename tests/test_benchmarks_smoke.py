@@ -84,7 +84,7 @@ def test_numpy_closed_loop_equals_jaxftc(recorded):
     np.testing.assert_allclose(
         rec["friction_estimate"].T, traj.friction_estimate, rtol=0, atol=1e-11
     )
-    for k in ("tracking_rmse", "friction_estimate_rmse", "control_effort", "max_abs_angle"):
+    for k in ("tracking_rmse", "friction_estimate_rmse", "control_effort", "max_abs_excursion"):
         np.testing.assert_allclose(m[k], getattr(met, k), rtol=1e-11, atol=1e-14)
 
 

@@ -34,13 +34,13 @@ def test_simulate_writes_trajectory_summary_and_plot(tmp_path, capsys):
     assert set(summary["metrics"]) >= {
         "tracking_rmse",
         "friction_estimate_rmse",
-        "max_abs_angle",
+        "max_abs_excursion",
         "control_effort",
     }
     data = np.load(out / "trajectory.npz")
     assert data["state"].shape == (1000, 4)
     np.testing.assert_allclose(
-        summary["metrics"]["max_abs_angle"], np.max(np.abs(data["state"][500:, 2])), rtol=1e-12
+        summary["metrics"]["max_abs_excursion"], np.max(np.abs(data["state"][500:, 2])), rtol=1e-12
     )
     assert (out / "trajectory.png").stat().st_size > 10_000
     assert json.loads((out / "summary.json").read_text()) == summary
@@ -118,5 +118,5 @@ def test_reproduce_small(tmp_path, capsys):
         assert (out / f"{name}.png").stat().st_size > 10_000
     assert "| compensator |" in (out / "metrics.md").read_text()
     # the uncompensated part is common to every loop (same noise, same plant)
-    before = {r["tracking_rmse_before_m"] for r in result["table"]}
+    before = {r["tracking_rmse_before"] for r in result["table"]}
     assert len(before) == 1

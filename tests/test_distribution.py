@@ -25,37 +25,51 @@ def _draws(dist, loop, n=N, seed=0):
     return new, jax.tree.map(np.asarray, draws)
 
 
+CART_POLE_SAMPLED = (
+    "plant.cart_mass",
+    "plant.pole_mass",
+    "plant.pole_length",
+    "friction.coulomb",
+    "friction.static",
+    "friction.viscous",
+    "noise_std",
+    "disturbance_std",
+    "initial.pole_angle",
+)
+
+
 def test_defaults_are_issue_3(loop):
     new, d = _draws(Distribution(), loop)
     p, nom = new.params, loop.params.nominal
     for name, lo, hi in [
-        ("cart_mass", 0.9, 1.1),
-        ("pole_mass", 0.9, 1.1),
-        ("pole_length", 0.95, 1.05),
-        ("coulomb", 0.7, 2.0),
-        ("static", 0.7, 2.0),
-        ("viscous", 0.7, 2.0),
+        ("plant.cart_mass", 0.9, 1.1),
+        ("plant.pole_mass", 0.9, 1.1),
+        ("plant.pole_length", 0.95, 1.05),
+        ("friction.coulomb", 0.7, 2.0),
+        ("friction.static", 0.7, 2.0),
+        ("friction.viscous", 0.7, 2.0),
         ("noise_std", 0.5, 2.0),
         ("disturbance_std", 0.5, 2.0),
-        ("initial_angle", -0.05, 0.05),
+        ("initial.pole_angle", -0.05, 0.05),
     ]:
         ks = stats.kstest(d[name], stats.uniform(lo, hi - lo).cdf)
         assert ks.pvalue > 1e-3, (name, ks)
-    np.testing.assert_allclose(p.plant.cart_mass, d["cart_mass"] * float(nom.cart_mass))
-    np.testing.assert_allclose(p.plant.pole_mass, d["pole_mass"] * float(nom.pole_mass))
-    np.testing.assert_allclose(p.plant.pole_length, d["pole_length"] * float(nom.pole_length))
-    np.testing.assert_allclose(p.friction.coulomb, d["coulomb"] * 0.25)
-    np.testing.assert_allclose(p.friction.static, d["static"] * 0.4)
-    np.testing.assert_allclose(p.friction.viscous, d["viscous"] * 0.6)
-    np.testing.assert_allclose(p.initial_state[:, 2], d["initial_angle"])
+    np.testing.assert_allclose(p.plant.cart_mass, d["plant.cart_mass"] * float(nom.cart_mass))
+    np.testing.assert_allclose(p.plant.pole_mass, d["plant.pole_mass"] * float(nom.pole_mass))
+    np.testing.assert_allclose(p.plant.pole_length, d["plant.pole_length"] * float(nom.pole_length))
+    np.testing.assert_allclose(p.friction.coulomb, d["friction.coulomb"] * 0.25)
+    np.testing.assert_allclose(p.friction.static, d["friction.static"] * 0.4)
+    np.testing.assert_allclose(p.friction.viscous, d["friction.viscous"] * 0.6)
+    np.testing.assert_allclose(p.initial_state[:, 2], d["initial.pole_angle"])
     np.testing.assert_allclose(p.disturbance_std, d["disturbance_std"] * 5e-3)
     np.testing.assert_allclose(
         p.noise_std, d["noise_std"][:, None] * np.asarray(loop.params.noise_std)[None, :]
     )
     # Independent draws per parameter.
-    assert abs(np.corrcoef(d["coulomb"], d["viscous"])[0, 1]) < 0.06
-    assert "stribeck_velocity" not in d and Distribution().sampled == tuple(
-        n for n in dist_mod.PARAMETERS if n not in ("friction_scale", "stribeck_velocity")
+    assert abs(np.corrcoef(d["friction.coulomb"], d["friction.viscous"])[0, 1]) < 0.06
+    assert "friction.stribeck_velocity" not in d
+    assert Distribution().sampled == tuple(
+        n for n in dist_mod.parameters() if n in CART_POLE_SAMPLED
     )
 
 
@@ -88,24 +102,24 @@ def test_only_the_plant_is_perturbed(loop):
     ],
 )
 def test_real_families_against_scipy(loop, spec, reference):
-    dist = Distribution.from_table({"initial_angle": spec})
+    dist = Distribution.from_table({"initial.pole_angle": spec})
     _, d = _draws(dist, loop)
-    assert stats.kstest(d["initial_angle"], reference.cdf).pvalue > 1e-3
+    assert stats.kstest(d["initial.pole_angle"], reference.cdf).pvalue > 1e-3
 
 
 def test_lognormal_and_absolute(loop):
     dist = Distribution.from_table(
         {
-            "coulomb": {"family": "lognormal", "median": 1.5, "sigma": 0.4},
-            "cart_mass": {"family": "uniform", "low": 2.0, "high": 3.0, "relative": False},
-            "pole_mass": 1.2,
+            "friction.coulomb": {"family": "lognormal", "median": 1.5, "sigma": 0.4},
+            "plant.cart_mass": {"family": "uniform", "low": 2.0, "high": 3.0, "relative": False},
+            "plant.pole_mass": 1.2,
         }
     )
     new, d = _draws(dist, loop)
-    assert stats.kstest(d["coulomb"], stats.lognorm(0.4, scale=1.5).cdf).pvalue > 1e-3
-    np.testing.assert_allclose(new.params.friction.coulomb, 0.25 * d["coulomb"])
-    np.testing.assert_array_equal(new.params.plant.cart_mass, d["cart_mass"])
-    assert d["cart_mass"].min() >= 2.0 and d["cart_mass"].max() <= 3.0
+    assert stats.kstest(d["friction.coulomb"], stats.lognorm(0.4, scale=1.5).cdf).pvalue > 1e-3
+    np.testing.assert_allclose(new.params.friction.coulomb, 0.25 * d["friction.coulomb"])
+    np.testing.assert_array_equal(new.params.plant.cart_mass, d["plant.cart_mass"])
+    assert d["plant.cart_mass"].min() >= 2.0 and d["plant.cart_mass"].max() <= 3.0
     np.testing.assert_allclose(new.params.plant.pole_mass, 1.2 * 0.1)
 
 
@@ -113,9 +127,9 @@ def test_friction_scale_is_common_and_model_stays_stale(loop):
     dist = Distribution.from_table(
         {
             "friction_scale": {"family": "uniform", "low": 0.7, "high": 2.0},
-            "coulomb": 1.0,
-            "static": 1.0,
-            "viscous": 1.0,
+            "friction.coulomb": 1.0,
+            "friction.static": 1.0,
+            "friction.viscous": 1.0,
         }
     )
     new, d = _draws(dist, loop, n=256)
@@ -129,7 +143,7 @@ def test_friction_scale_is_common_and_model_stays_stale(loop):
 
 
 def test_scenario_family_keeps_the_built_value(loop):
-    dist = Distribution.from_table({n: {"family": "scenario"} for n in dist_mod.PARAMETERS})
+    dist = Distribution.from_table({n: {"family": "scenario"} for n in dist_mod.parameters()})
     new, d = sample(dist, loop, jax.random.key(3))
     assert d == {}
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(loop), strict=True):
@@ -139,8 +153,10 @@ def test_scenario_family_keeps_the_built_value(loop):
 def test_draws_are_keyed_per_parameter(loop):
     key = jax.random.key(7)
     a = sample(Distribution(), loop, key)[1]
-    b = sample(Distribution.from_table({"pole_mass": 1.0, "coulomb": 0.9}), loop, key)[1]
-    for name in ("cart_mass", "static", "viscous", "noise_std", "initial_angle"):
+    other = Distribution.from_table({"plant.pole_mass": 1.0, "friction.coulomb": 0.9})
+    b = sample(other, loop, key)[1]
+    kept = ("plant.cart_mass", "friction.static", "friction.viscous", "noise_std")
+    for name in (*kept, "initial.pole_angle"):
         assert float(a[name]) == float(b[name])
     # Jitted and eager agree; the spec is hashable (usable as a static argument).
     c = jax.jit(sample, static_argnums=0)(Distribution(), loop, key)[1]
@@ -151,39 +167,64 @@ def test_draws_are_keyed_per_parameter(loop):
 def test_round_trip_and_load_with_overrides(tmp_path):
     cfg = tmp_path / "mc.toml"
     cfg.write_text(
-        '[montecarlo]\nruns = 10\ncart_mass = { family = "uniform", low = 0.8, high = 1.2 }\n'
+        "[montecarlo]\nruns = 10\n[montecarlo.plant]\n"
+        'cart_mass = { family = "uniform", low = 0.8, high = 1.2 }\n'
     )
     _, extras = load(
         cfg,
-        ['montecarlo.coulomb={family="lognormal", median=1.0, sigma=0.1}', "montecarlo.static=2"],
+        [
+            'montecarlo.friction.coulomb={family="lognormal", median=1.0, sigma=0.1}',
+            "montecarlo.friction.static=2",
+        ],
         extra_sections=("montecarlo",),
     )
     dist = Distribution.from_table(extras["montecarlo"], ignore=("runs",))
-    assert dist["cart_mass"] == ParameterDistribution("uniform", True, low=0.8, high=1.2)
-    assert dist["coulomb"].family == "lognormal" and dist["static"].value == 2.0
-    assert dist["viscous"] == dist_mod.DEFAULTS["viscous"]
+    assert dist["plant.cart_mass"] == ParameterDistribution("uniform", True, low=0.8, high=1.2)
+    assert dist["friction.coulomb"].family == "lognormal" and dist["friction.static"].value == 2.0
+    assert dist["friction.viscous"] == Distribution()["friction.viscous"]
     assert Distribution.from_table(dist.to_dict()) == dist
     assert hash(dist) == hash(Distribution.from_table(dist.to_dict()))
 
 
 U, MC = "uniform", r"montecarlo\."
 BAD = [
-    ({"cart_mass": {"family": U, "low": 1.2, "high": 0.8}}, r"cart_mass\.low = 1\.2: must be <="),
     (
-        {"initial_angle": {"family": "normal", "mean": 0, "std": -1}},
-        r"initial_angle\.std = -1\.0: must be >=",
+        {"plant.cart_mass": {"family": U, "low": 1.2, "high": 0.8}},
+        r"plant\.cart_mass\.low = 1\.2: must be <=",
     ),
-    ({"coulomb": {"family": "gamma"}}, r"coulomb\.family = 'gamma': must be one of fixed, uniform"),
-    ({"cart_mas": 1.0}, r"cart_mas: unknown parameter \(allowed: cart_mass"),
-    ({"coulomb": {"low": 0.1}}, r"coulomb\.family = None"),
-    ({"cart_mass": {"family": "normal", "mean": 1, "std": 0.1}}, r"cart_mass\.family = 'normal'"),
-    ({"pole_mass": {"family": U, "low": -0.1, "high": 1}}, r"pole_mass\.low = -0\.1: pole_mass"),
+    (
+        {"initial.pole_angle": {"family": "normal", "mean": 0, "std": -1}},
+        r"initial\.pole_angle\.std = -1\.0: must be >=",
+    ),
+    (
+        {"friction.coulomb": {"family": "gamma"}},
+        r"friction\.coulomb\.family = 'gamma': must be one of fixed, uniform",
+    ),
+    ({"cart_mas": 1.0}, r"cart_mas: unknown parameter \(allowed for plant cart_pole: plant\.cart"),
+    ({"friction.coulomb": {"low": 0.1}}, r"friction\.coulomb\.family = None"),
+    (
+        {"plant.cart_mass": {"family": "normal", "mean": 1, "std": 0.1}},
+        r"plant\.cart_mass\.family = 'normal'",
+    ),
+    (
+        {"plant.pole_mass": {"family": U, "low": -0.1, "high": 1}},
+        r"plant\.pole_mass\.low = -0\.1: plant\.pole_mass",
+    ),
     ({"noise_std": {"family": "fixed", "value": 1, "relative": False}}, r"noise_std\.relative"),
-    ({"coulomb": {"family": U, "low": 0.5}}, r"coulomb\.high: missing"),
-    ({"coulomb": {"family": U, "low": 0.5, "high": 1, "std": 1}}, r"coulomb\.std: unknown key"),
-    ({"coulomb": {"family": "lognormal", "median": 1, "sigma": -0.1}}, r"coulomb\.sigma = -0\.1"),
-    ({"coulomb": {"family": "fixed", "value": "big"}}, r"coulomb\.value = 'big': must be a finite"),
-    ({"coulomb": "big"}, r"coulomb = 'big': must be a number or a table"),
+    ({"friction.coulomb": {"family": U, "low": 0.5}}, r"friction\.coulomb\.high: missing"),
+    (
+        {"friction.coulomb": {"family": U, "low": 0.5, "high": 1, "std": 1}},
+        r"friction\.coulomb\.std: unknown key",
+    ),
+    (
+        {"friction.coulomb": {"family": "lognormal", "median": 1, "sigma": -0.1}},
+        r"friction\.coulomb\.sigma = -0\.1",
+    ),
+    (
+        {"friction.coulomb": {"family": "fixed", "value": "big"}},
+        r"friction\.coulomb\.value = 'big': must be a finite",
+    ),
+    ({"friction.coulomb": "big"}, r"friction\.coulomb = 'big': must be a number or a table"),
 ]
 
 

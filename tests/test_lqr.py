@@ -1,9 +1,13 @@
 """LQR: jacfwd linearisation against MODEL.md's hand-written A, B; gain against control.lqr."""
 
+import dataclasses
+
 import control
 import numpy as np
 
-from jaxftc import lqr, plant
+from jaxftc import lqr
+from jaxftc.plants import CartPole
+from jaxftc.plants import cart_pole as plant
 
 NOMINAL = plant.CartPoleParams(1.0, 0.1, 0.3, 9.81)
 
@@ -16,18 +20,26 @@ def hand_ab(M=1.0, m=0.1, L=0.3, g=9.81):
     return A, B
 
 
+@dataclasses.dataclass(frozen=True)
+class _Shifted(CartPole):
+    """The cart-pole linearised at cart position 3.7 m instead of the origin."""
+
+    def equilibrium(self, p):
+        return np.array([3.7, 0.0, 0.0, 0.0]), 0.0
+
+
 def test_linearisation_matches_the_hand_form():
-    A, B = lqr.linearize(NOMINAL)
+    A, B = lqr.linearize(CartPole(), NOMINAL)
     Ah, Bh = hand_ab()
     np.testing.assert_allclose(A, Ah, atol=1e-12)
     np.testing.assert_allclose(B, Bh, atol=1e-12)
     # independent of the cart position (paper Sec. 4)
-    A2, B2 = lqr.linearize(NOMINAL, cart_position=3.7)
+    A2, B2 = lqr.linearize(_Shifted(), NOMINAL)
     np.testing.assert_allclose(A2, Ah, atol=1e-12)
 
 
 def test_gain_equals_control_lqr_on_the_hand_a_b():
-    K, poles = lqr.gain(NOMINAL, [10.0] * 4, 1.0)
+    K, poles = lqr.gain(CartPole(), NOMINAL, [10.0] * 4, 1.0)
     Ah, Bh = hand_ab()
     Kref, _, _ = control.lqr(Ah, Bh, 10 * np.eye(4), np.eye(1))
     np.testing.assert_allclose(K, np.asarray(Kref).ravel(), rtol=1e-10)
@@ -36,7 +48,7 @@ def test_gain_equals_control_lqr_on_the_hand_a_b():
 
 
 def test_closed_loop_is_stable_with_the_model_md_poles():
-    K, poles = lqr.gain(NOMINAL, [10.0] * 4, 1.0)
+    K, poles = lqr.gain(CartPole(), NOMINAL, [10.0] * 4, 1.0)
     Ah, Bh = hand_ab()
     eig = np.linalg.eigvals(Ah - Bh @ K[None, :])
     assert np.all(eig.real < 0)

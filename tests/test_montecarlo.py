@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import jaxftc
-from jaxftc import plant
 from jaxftc.distribution import sample
+from jaxftc.plants import cart_pole as plant
 from montecarlo import cli, config, report, runner, stats
 from montecarlo.engine import Engine, run_keys
 
@@ -42,8 +42,8 @@ def test_outputs(reference_dir):
     np.testing.assert_array_equal(cols["index"], np.arange(6))
     assert set(cols["nlga.status"]) == {"ok"}
     # draws within the default supports
-    assert np.all((cols["cart_mass"] >= 0.9) & (cols["cart_mass"] <= 1.1))
-    assert np.all(np.abs(cols["initial_angle"]) <= 0.05)
+    assert np.all((cols["plant.cart_mass"] >= 0.9) & (cols["plant.cart_mass"] <= 1.1))
+    assert np.all(np.abs(cols["initial.pole_angle"]) <= 0.05)
     summary = json.loads((reference_dir / "summary.json").read_text())
     nlga = summary["compensators"]["nlga"]["tracking_rmse"]
     assert nlga["n"] == 6
@@ -75,11 +75,11 @@ def test_common_random_numbers_and_per_run_keys(reference_dir):
     one = Engine(loop, cfg.distribution, cfg.seed, 1)
     res = one.run_chunk(4, 5)  # run 4 on its own, in a chunk of one
     np.testing.assert_allclose(res.metrics["tracking_rmse"][0, 1], cols["nlga.tracking_rmse"][4])
-    np.testing.assert_allclose(res.draws["coulomb"][0], cols["coulomb"][4])
+    np.testing.assert_allclose(res.draws["friction.coulomb"][0], cols["friction.coulomb"][4])
     # every compensator of a run sees the same noise key: rerun each one alone, independently
     k_sample, k_noise = run_keys(jax.random.key(cfg.seed), 4)
     sampled, draws = sample(cfg.distribution, loop.with_config(noise_stream="per_step"), k_sample)
-    np.testing.assert_allclose(draws["cart_mass"], cols["cart_mass"][4], rtol=1e-15)
+    np.testing.assert_allclose(draws["plant.cart_mass"], cols["plant.cart_mass"][4], rtol=1e-15)
     for c in ("none", "nlga", "model", "oracle"):
         m = jax.jit(jaxftc.rollout_metrics)(sampled.with_compensator(c), k_noise)
         np.testing.assert_allclose(m.tracking_rmse, cols[f"{c}.tracking_rmse"][4], rtol=1e-12)
@@ -120,13 +120,14 @@ def test_four_devices_give_the_same_runs(reference_dir, tmp_path):
 
 
 def test_failures_are_frozen_flagged_and_left_out(tmp_path):
-    cfg = _cfg(runs=8, chunk=8, divergence_angle=0.03)
+    inf = float("inf")
+    cfg = _cfg(runs=8, chunk=8, state_limit=[inf, inf, 0.03, inf])
     loop = jaxftc.build(cfg.scenario)
     res = Engine(loop, cfg.distribution, cfg.seed, 8).run_chunk(0, 8)
     diverged = res.status == 1
     assert diverged.any() and (~diverged).any()
     # frozen at failure: the state never went far past the limit
-    assert np.all(res.metrics["max_abs_angle_run"][diverged] < 0.03 + 0.01)
+    assert np.all(res.metrics["max_abs_excursion_run"][diverged] < 0.03 + 0.01)
     summary = report.summary(cfg, res)
     for j, c in enumerate(("none", "nlga", "model", "oracle")):
         entry = summary["compensators"][c]
@@ -166,9 +167,15 @@ def test_refuses_a_directory_holding_something_else(reference_dir, tmp_path, cap
 
 
 BAD = [
-    (["--set", 'montecarlo.cart_mass={family="uniform", low=1.2, high=0.8}'], "cart_mass.low"),
-    (["--set", 'montecarlo.initial_angle={family="normal", mean=0, std=-1}'], "initial_angle.std"),
-    (["--set", 'montecarlo.coulomb={family="weibull"}'], "coulomb.family"),
+    (
+        ["--set", 'montecarlo.plant.cart_mass={family="uniform", low=1.2, high=0.8}'],
+        "plant.cart_mass.low",
+    ),
+    (
+        ["--set", 'montecarlo.initial.pole_angle={family="normal", mean=0, std=-1}'],
+        "initial.pole_angle.std",
+    ),
+    (["--set", 'montecarlo.friction.coulomb={family="weibull"}'], "friction.coulomb.family"),
     (["--set", "montecarlo.cart_weight=1.0"], "montecarlo.cart_weight"),
     (["--runs", "0"], "--runs"),
     (["--set", "montecarlo.runs=-3"], "montecarlo.runs"),

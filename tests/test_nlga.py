@@ -4,7 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxftc import nlga, plant
+from jaxftc import nlga
+from jaxftc.plants import CartPole
+from jaxftc.plants import cart_pole as plant
 
 P = plant.CartPoleParams(1.0, 0.1, 0.3, 9.81)
 
@@ -16,7 +18,7 @@ def states(n=50, seed=0):
 
 @pytest.fixture(scope="module")
 def design():
-    return nlga.cart_pole_design(P)
+    return nlga.plant_design(CartPole(), P)
 
 
 def test_output_is_decoupled_from_the_pivot_torque(design):
@@ -57,13 +59,13 @@ def test_output_derivative_identity(design):
 
 def test_coupled_output_is_refused():
     with pytest.raises(nlga.DesignError, match="not decoupled"):
-        nlga.design(nlga.cart_pole_system(), lambda x, p: x[3], P, states(8))
+        nlga.design(nlga.system(CartPole()), lambda x, p: x[3], P, states(8))
 
 
 def test_undetectable_output_is_refused():
     """The cart position is decoupled (L_pd x1 = 0) but blind to the fault (L_l x1 = 0)."""
     with pytest.raises(nlga.DesignError, match="not detectable"):
-        nlga.design(nlga.cart_pole_system(), lambda x, p: x[0], P, states(8))
+        nlga.design(nlga.system(CartPole()), lambda x, p: x[0], P, states(8))
 
 
 def test_generic_design_on_another_system():

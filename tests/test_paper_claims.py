@@ -26,7 +26,7 @@ def test_default_scenario_reproduces_the_papers_claims():
     n = i["nlga"]
     assert float(m.friction_estimate_rmse[n]) < float(m.model_friction_estimate_rmse[n])
     # the pole stays up
-    assert float(jnp.max(m.max_abs_angle_run)) < 0.2
+    assert float(jnp.max(m.max_abs_excursion_run)) < 0.2
     # MODEL.md sanity range for the uncompensated loop and the estimate (not a target)
     assert 0.08 < tracking["none"] < 0.14
     assert 0.08 < float(m.friction_estimate_rmse[n]) < 0.14

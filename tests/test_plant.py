@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxftc import plant
+from jaxftc.plants import cart_pole as plant
 from jaxftc.rollout import rk4_step
 
 P = plant.CartPoleParams(1.1, 0.11, 0.3, 9.81)

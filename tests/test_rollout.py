@@ -9,8 +9,12 @@ from scipy.integrate import solve_ivp
 
 import jaxftc
 from jaxftc import adaptive_filter as af
-from jaxftc import friction, plant
-from jaxftc.rollout import CART_POLE_OUTPUT
+from jaxftc import friction
+from jaxftc.plants import CartPole
+from jaxftc.plants import cart_pole as plant
+from jaxftc.rollout import decoupled_output
+
+CART_POLE_OUTPUT = decoupled_output(CartPole())
 
 SHORT = {"simulation.duration": 2.0, "compensator.switch_on": 1.0}
 
@@ -45,7 +49,9 @@ def test_trajectory_shapes_and_timing(short_loop, short_run):
     np.testing.assert_allclose(
         metrics.friction_estimate_rmse, np.sqrt(np.mean(fe[on] ** 2)), rtol=1e-10
     )
-    np.testing.assert_allclose(metrics.max_abs_angle, np.max(np.abs(traj.state[on, 2])), rtol=1e-12)
+    np.testing.assert_allclose(
+        metrics.max_abs_excursion, np.max(np.abs(traj.state[on, 2])), rtol=1e-12
+    )
     np.testing.assert_allclose(
         metrics.control_effort, np.sqrt(np.mean(np.asarray(traj.control)[on] ** 2)), rtol=1e-10
     )
@@ -225,13 +231,17 @@ def test_float32_and_float64_agree():
     assert loop32.params.gain.dtype == jnp.float32
     m32 = jax.jit(jaxftc.rollout_metrics)(loop32, jax.random.key(5))
     assert m32.tracking_rmse.dtype == jnp.float32
-    for name in ("tracking_rmse", "friction_estimate_rmse", "max_abs_angle", "control_effort"):
+    for name in ("tracking_rmse", "friction_estimate_rmse", "max_abs_excursion", "control_effort"):
         np.testing.assert_allclose(getattr(m32, name), getattr(m64, name), rtol=2e-3)
 
 
 def test_diverging_run_is_frozen_and_flagged():
     s = jaxftc.Scenario().with_overrides(
-        {**SHORT, "simulation.divergence_angle": 0.05, "initial.state": [0, 0, 0.1, 0]}
+        {
+            **SHORT,
+            "simulation.state_limit": [float("inf"), float("inf"), 0.05, float("inf")],
+            "initial.state": [0, 0, 0.1, 0],
+        }
     )
     traj, m = jax.jit(jaxftc.rollout)(jaxftc.build(s), jax.random.key(0))
     assert bool(m.diverged) and not bool(m.nonfinite)

@@ -107,11 +107,13 @@ def test_a_plant_parameter_the_distribution_overwrites_is_refused():
     with pytest.raises(ScenarioError, match="overwritten by the distribution"):
         resolve(Scenario(), ["plant.cart_mass"], distribution=dist)
     resolve(
-        Scenario(), ["plant.cart_mass"], distribution=dist.replace(cart_mass={"family": "scenario"})
+        Scenario(),
+        ["plant.cart_mass"],
+        distribution=dist.replace(**{"plant.cart_mass": {"family": "scenario"}}),
     )
     resolve(Scenario(), ["friction.viscous"], distribution=dist)  # relative draws: fine
     absolute = dist.replace(
-        viscous={"family": "uniform", "low": 0.5, "high": 1.0, "relative": False}
+        **{"friction.viscous": {"family": "uniform", "low": 0.5, "high": 1.0, "relative": False}}
     )
     with pytest.raises(ScenarioError, match="absolute terms"):
         resolve(Scenario(), ["friction.viscous"], distribution=absolute)
@@ -125,14 +127,17 @@ def test_a_plant_parameter_the_distribution_overwrites_is_refused():
     [
         None,
         {"runs": 10, "seed": 4, "chunk_size": 8, "envelope_runs": 2, "envelope_samples": 3},
-        {"duration": 40, "switch_on": 20, "divergence_angle": "inf", "divergence_position": 2},
-        {"coulomb": {"family": "lognormal", "median": 1.2, "sigma": 0.3}, "pole_length": 1.05},
+        {"duration": 40, "switch_on": 20, "state_limit": [2, "inf", "inf", "inf"]},
+        {
+            "friction": {"coulomb": {"family": "lognormal", "median": 1.2, "sigma": 0.3}},
+            "plant.pole_length": 1.05,
+        },
     ],
 )
 def test_the_runs_are_those_of_jaxftc_montecarlo(table):
     montecarlo = pytest.importorskip("montecarlo")
-    if table and table.get("divergence_angle") == "inf":
-        table = table | {"divergence_angle": float("inf")}
+    if table and "state_limit" in table:
+        table = table | {"state_limit": [float(v) for v in table["state_limit"]]}
     s = Scenario().with_overrides({"filter.bandwidth": 9.0})
     ours, dist = monte_carlo_setting(s, table)
     theirs = montecarlo.from_tables(s, table)
@@ -143,9 +148,13 @@ def test_the_runs_are_those_of_jaxftc_montecarlo(table):
 @pytest.mark.parametrize(
     "table, match",
     [
-        ({"duration": 0}, r"montecarlo.duration = 0.0: must be a number > 0"),
-        ({"switch_on": -1}, r"montecarlo.switch_on = -1.0: must be a number >= 0"),
-        ({"divergence_angle": "big"}, r"montecarlo.divergence_angle = 'big'"),
+        ({"duration": 0}, r"montecarlo.duration = 0.0: must be > 0"),
+        ({"switch_on": -1}, r"montecarlo.switch_on = -1.0: must be >= 0"),
+        ({"state_limit": "big"}, r"montecarlo.state_limit = 'big'"),
+        (
+            {"state_limit": [1.0, 2.0]},
+            r"montecarlo.state_limit = \[1.0, 2.0\]: must be a list of 4",
+        ),
         ({"masss": 1.0}, r"montecarlo.masss: unknown parameter"),
     ],
 )
@@ -276,7 +285,8 @@ def test_gradient_of_the_full_objective_equals_central_differences():
 
 def test_a_failed_run_makes_the_objective_nan(short):
     s, _ = short
-    loop = jaxftc.build(s.with_overrides({"simulation.divergence_position": 1e-6}))
+    inf = float("inf")
+    loop = jaxftc.build(s.with_overrides({"simulation.state_limit": [1e-6, inf, inf, inf]}))
     ps = resolve(s, ["filter.beta"])
     o = obj.Objective(ps, (1.0, 0.0, 0.0), None)
     loop = loop.replace(initial_state=jnp.asarray([0.1, 0.0, 0.0, 0.0]))

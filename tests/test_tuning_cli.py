@@ -49,7 +49,7 @@ TINY = [
         (["--bound", "filter.beta=1"], "--bound 'filter.beta=1': must look like NAME=LOW,HIGH"),
         (["--batch", "0"], "tuning.batch = 0"),
         (["--objective", "speed"], "unknown term 'speed'"),
-        (["--set", "montecarlo.cart_mass=-1"], "montecarlo.cart_mass"),
+        (["--set", "montecarlo.plant.cart_mass=-1"], "montecarlo.plant.cart_mass"),
         (["--set", "montecarlo.duration=0"], "montecarlo.duration = 0"),
         (["--set", "filter.bandwidth=-1"], "filter.bandwidth = -1"),
         (["--steps", "many"], "argument --steps: invalid int value"),
@@ -96,7 +96,7 @@ def test_end_to_end_tiny_run(tmp_path, capsys):
     assert len(report["grid"]["objective"]) == 2
     assert report["optimisation"]["history"][0]["values"] == report["initial"]
     assert report["versions"]["jax"] and report["scenario"]["simulation"]["duration"] == 1.0
-    assert report["scenario"]["simulation"]["divergence_angle"] == 1.0  # Monte Carlo's limit
+    assert report["scenario"]["simulation"]["state_limit"][2] == 1.0  # Monte Carlo's limit
     # the tuned scenario: what `jaxftc simulate --config` and `montecarlo --config` read
     scenario, _ = load(out / "tuned.toml")
     assert load(out / "tuned.toml", (), ("montecarlo",))[0] == scenario  # as montecarlo reads it

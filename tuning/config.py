@@ -17,7 +17,7 @@ from jaxftc import ScenarioError
 
 TERMS = ("friction_estimate", "tracking", "control_effort")
 """Loss terms (batch means of per-run mean squares over the scenario's metrics window):
-friction-estimate error (N^2), cart tracking error (m^2), control force (N^2)."""
+friction-estimate error (N^2), tracking error (output unit^2), control force (input unit^2)."""
 
 SCHEDULES = ("constant", "cosine")
 OPTIMIZERS = ("adam", "sgd")
@@ -48,7 +48,9 @@ class TuningConfig:
         seed, heldout_seed: root seeds of the training and held-out batches (held-out
             default ``seed + 1``; they must differ). Run ``i`` of a batch is run ``i`` of
             ``jaxftc montecarlo --seed <root>`` (same keys, see :mod:`tuning.objective`).
-        smoothing: friction surrogate ``sign(v) -> tanh(v / smoothing)`` for training, m/s.
+        smoothing: friction surrogate ``sign(v) -> tanh(v / smoothing)`` for training, in
+            the sliding-velocity unit; ``None`` (default): :func:`tuning.run.default_smoothing`
+            (``1e-3 m/s`` on the cart-pole).
         remat: rematerialise each rollout step in the backward pass (bounded memory).
         grid: points per axis of the check grid (0 = no grid, else >= 2).
         distribution: draw the runs from the ``[montecarlo]`` distribution (else only the
@@ -71,7 +73,7 @@ class TuningConfig:
     heldout_batch: int = 64
     seed: int = 0
     heldout_seed: int | None = None
-    smoothing: float = 1e-3
+    smoothing: float | None = None
     remat: bool = True
     grid: int = 9
     distribution: bool = True
@@ -93,8 +95,9 @@ class TuningConfig:
         d["params"] = list(self.params)
         d["bounds"] = {n: [lo, hi] for n, lo, hi in self.bounds}
         d["objective"] = dict(self.objective)
-        if self.heldout_seed is None:
-            del d["heldout_seed"]
+        for key in ("heldout_seed", "smoothing"):
+            if d[key] is None:
+                del d[key]
         return d
 
     @classmethod
@@ -137,7 +140,8 @@ class TuningConfig:
         v["seed"] = _int("seed", table.get("seed", d.seed), 0)
         hs = table.get("heldout_seed")
         v["heldout_seed"] = None if hs is None else _int("heldout_seed", hs, 0)
-        v["smoothing"] = _float("smoothing", table.get("smoothing", d.smoothing), 0.0)
+        sm = table.get("smoothing")
+        v["smoothing"] = None if sm is None else _float("smoothing", sm, 0.0)
         v["remat"] = _bool("remat", table.get("remat", d.remat))
         v["grid"] = _int("grid", table.get("grid", d.grid), 0)
         if v["grid"] == 1:

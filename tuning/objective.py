@@ -6,7 +6,7 @@ For parameters ``theta`` (SI units) and a batch of runs ``i = 0..B-1`` from a ro
 
 where ``MS_t,i`` is the mean square over the scenario's metrics window (``[metrics]``; by
 default the compensated half) of term ``t``: the friction-estimate error of the NLGA filter
-(``F_hat - F``, N^2), the cart tracking error (m^2) or the control force (N^2). The batch mean
+(``F_hat - F``, N^2), the tracking error (output unit^2) or the control force (N^2). The batch mean
 of per-run mean squares is a Monte Carlo estimate of the expected loss over the scenario
 distribution and the noise.
 

@@ -5,7 +5,8 @@ A tuned parameter is named as in the scenario (``filter.forgetting_factor``; the
 ``z = log(value)``, inside a box ``[log low, log high]``: positivity is built in and the
 optimiser's steps are relative changes, which suits gains that span decades.
 
-The mapping is explicit (:data:`TUNABLE`): a name writes every leaf that :func:`jaxftc.build`
+The mapping is explicit (:data:`TUNABLE`, plus ``plant.<key>`` for every parameter of the
+scenario's plant: :func:`tunable`): a name writes every leaf that :func:`jaxftc.build`
 derives from that scenario field, so ``apply(build(s), {name: v})`` has the same leaves as
 ``build(s.with_overrides({name: v}))``. Where the scenario leaves a model-based compensator
 value to "follow" a filter or plant value (``compensator.model_bandwidth`` unset follows
@@ -48,10 +49,6 @@ TUNABLE: dict[str, tuple[tuple[_Target, ...], tuple[tuple[str, str, str], ...]]]
     ),
     "filter.initial_covariance": ((("filter", "initial_covariance"),), ()),
     "filter.max_covariance": ((("filter", "max_covariance"),), ()),
-    "plant.cart_mass": ((("plant", "cart_mass"),), ()),
-    "plant.pole_mass": ((("plant", "pole_mass"),), ()),
-    "plant.pole_length": ((("plant", "pole_length"),), ()),
-    "plant.gravity": ((("plant", "gravity"),), ()),
     "friction.coulomb": (
         (("friction", "coulomb"),),
         (("model_compensator", "coulomb", "model_coulomb"),),
@@ -68,7 +65,17 @@ TUNABLE: dict[str, tuple[tuple[_Target, ...], tuple[tuple[str, str, str], ...]]]
     "compensator.model_viscous": ((("model_compensator", "viscous"),), ()),
     "compensator.model_bandwidth": ((("model_compensator", "bandwidth"),), ()),
 }
-"""Every supported name, with the :class:`~jaxftc.LoopParams` leaves it writes."""
+"""Every supported name but the plant's own, with the :class:`~jaxftc.LoopParams` leaves it
+writes (:func:`tunable` adds ``plant.<key>``)."""
+
+
+def tunable(scenario: Scenario | None = None) -> dict:
+    """:data:`TUNABLE` plus ``plant.<key>`` for every parameter of ``scenario``'s plant."""
+    if scenario is None:
+        return dict(TUNABLE)
+    keys = scenario.plant_model.parameter_names
+    return {**TUNABLE, **{f"plant.{k}": (((("plant", k),), ())) for k in keys}}
+
 
 _REFUSED = {
     "nominal": "sets the LQR gain, computed by control.lqr outside JAX (no gradient)",
@@ -76,23 +83,16 @@ _REFUSED = {
     "friction.smoothing": "is the friction surrogate itself; set tuning.smoothing instead",
 }
 
-# The distribution's (jaxftc.distribution) entries that overwrite a tunable leaf: a tuned
-# plant parameter the distribution draws would have no effect on the runs.
-_DRAWN_ABSOLUTE = {
-    "plant.cart_mass": "cart_mass",
-    "plant.pole_mass": "pole_mass",
-    "plant.pole_length": "pole_length",
-}
-_DRAWN_IF_ABSOLUTE = {
-    "friction.coulomb": "coulomb",
-    "friction.static": "static",
-    "friction.viscous": "viscous",
-    "friction.stribeck_velocity": "stribeck_velocity",
-}
+# The distribution's (jaxftc.distribution) entries that overwrite a tunable leaf: a plant
+# parameter the distribution draws (around the nominal model) would have no effect on the runs;
+# a friction coefficient only when drawn in absolute terms.
+_DRAWN_IF_ABSOLUTE = ("friction.coulomb", "friction.static", "friction.viscous")
+_DRAWN_IF_ABSOLUTE += ("friction.stribeck_velocity",)
 
 
-def canonical(name: str, field: str = "tuning.params") -> str:
-    """The scenario name of a parameter (resolving aliases).
+def canonical(name: str, field: str = "tuning.params", scenario: Scenario | None = None) -> str:
+    """The scenario name of a parameter (resolving aliases); ``plant.<key>`` names are checked
+    against ``scenario``'s plant (default the cart-pole).
 
     Raises:
         ScenarioError: for a name that is not tunable, with the reason or the allowed names.
@@ -100,13 +100,14 @@ def canonical(name: str, field: str = "tuning.params") -> str:
     if not isinstance(name, str):
         raise ScenarioError(f"{field}: parameter names must be strings, got {name!r}")
     name = ALIASES.get(name.strip(), name.strip())
-    if name in TUNABLE:
+    allowed_names = tunable(scenario or Scenario())
+    if name in allowed_names:
         return name
     section = name.split(".", 1)[0]
     reason = _REFUSED.get(name) or _REFUSED.get(section)
     if reason is not None:
         raise ScenarioError(f"{field}: parameter {name!r} cannot be tuned: it {reason}")
-    allowed = ", ".join(list(TUNABLE) + list(ALIASES))
+    allowed = ", ".join(list(allowed_names) + list(ALIASES))
     raise ScenarioError(f"{field}: unknown parameter {name!r} (allowed: {allowed})")
 
 
@@ -225,13 +226,14 @@ def resolve(
     """
     if isinstance(names, str) or not names:
         raise ScenarioError(f"tuning.params = {names!r}: must be a non-empty list of names")
-    canon = [canonical(n) for n in names]
+    canon = [canonical(n, scenario=scenario) for n in names]
+    table = tunable(scenario)
     for n in canon:
         if canon.count(n) > 1:
             raise ScenarioError(f"tuning.params = {list(names)!r}: {n!r} appears twice")
     given = {}
     for key, pair in (bounds or {}).items():
-        name = canonical(key, f"tuning.bounds.{key}")
+        name = canonical(key, f"tuning.bounds.{key}", scenario)
         if name not in canon:
             raise ScenarioError(
                 f"tuning.bounds.{key}: not a tuned parameter (tuned: {', '.join(canon)})"
@@ -247,7 +249,7 @@ def resolve(
                 "(it is optimised in log space)"
             )
         low, high = given.get(name, (value / bound_factor, value * bound_factor))
-        always, follow = TUNABLE[name]
+        always, follow = table[name]
         targets = list(always)
         for field, sub, unset in follow:
             # A follower that is tuned itself is written by its own entry, not this one.
@@ -283,19 +285,16 @@ def _check_bounds(field: str, pair) -> tuple[float, float]:
 def _check_not_drawn(name: str, distribution) -> None:
     if distribution is None:
         return
-    if name in _DRAWN_ABSOLUTE:
-        entry = _DRAWN_ABSOLUTE[name]
-        if distribution[entry].family != "scenario":
-            raise ScenarioError(
-                f"tuning.params: {name!r} is overwritten by the distribution "
-                f"(montecarlo.{entry} is drawn around the nominal model); tuning it has no "
-                f'effect (set montecarlo.{entry} = {{family = "scenario"}} to tune it)'
-            )
+    if name.startswith("plant.") and distribution[name].family != "scenario":
+        raise ScenarioError(
+            f"tuning.params: {name!r} is overwritten by the distribution "
+            f"(montecarlo.{name} is drawn around the nominal model); tuning it has no "
+            f'effect (set montecarlo.{name} = {{family = "scenario"}} to tune it)'
+        )
     if name in _DRAWN_IF_ABSOLUTE:
-        entry = _DRAWN_IF_ABSOLUTE[name]
-        d = distribution[entry]
+        d = distribution[name]
         if d.family != "scenario" and not d.relative:
             raise ScenarioError(
                 f"tuning.params: {name!r} is overwritten by the distribution "
-                f"(montecarlo.{entry} is drawn in absolute terms); tuning it has no effect"
+                f"(montecarlo.{name} is drawn in absolute terms); tuning it has no effect"
             )

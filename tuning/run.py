@@ -10,7 +10,8 @@
 4. Write ``tuned.json``, ``loss_curve.png``, ``landscape.png`` and ``tuned.toml`` (the scenario
    with the tuned values, exact friction, which ``jaxftc simulate --config`` reads).
 
-Why ``eps = 1e-3 m/s`` by default (measured by ``python -m tuning.smoothing``): it must be
+Why ``eps = 1e-3 m/s`` by default on the cart-pole (measured by ``python -m tuning.smoothing``;
+:func:`default_smoothing` gives the rule for any plant): it must be
 small against the velocities where the friction changes shape (the Stribeck velocity
 ``vs = 0.02 m/s``, which is also the sawtooth's cart speed), so that the surrogate is the real
 friction outside a narrow band around ``v = 0``; and not so small that the slope ``Fs / eps`` at
@@ -35,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxftc import Scenario, build
+from jaxftc.plants.base import stack
 from jaxftc.provenance import atomic_write_bytes, write_json
 
 from . import grid as grid_mod
@@ -46,6 +48,31 @@ from .parameters import ParameterSet, resolve
 
 GRID_TOLERANCE = 0.02
 """The tuned objective must be within 2 % of the grid's best point."""
+
+
+def velocity_unit(scenario: Scenario) -> str:
+    """Unit of the plant's sliding velocity (the friction surrogate's ``eps``)."""
+    plant = scenario.plant_model
+    return plant.states[plant.velocity_index].unit
+
+
+def default_smoothing(scenario: Scenario) -> float:
+    """The friction surrogate's ``eps`` when ``tuning.smoothing`` is not set.
+
+    ``vs / 20`` (the surrogate is the real friction outside a narrow band around ``v = 0``:
+    ``1e-3 m/s`` on the cart-pole), raised where needed so that RK4 stays stable on the
+    surrogate's slope ``Fs / eps`` at ``v = 0``: the sliding velocity then relaxes at the rate
+    ``g_v Fs / eps`` (``g_v`` the velocity entry of the input field at the equilibrium), and
+    RK4 with step ``h`` needs ``h g_v Fs / eps < 2.78``; the rule keeps a factor 2 below it.
+    """
+    plant = scenario.plant_model
+    nominal = plant.params(scenario.nominal)
+    x0, _ = plant.equilibrium(nominal)
+    g_v = abs(float(stack(plant.input_field(tuple(x0), nominal))[plant.velocity_index]))
+    fr = scenario.friction
+    h = scenario.simulation.sample_time / scenario.simulation.substeps
+    stiff = 2.0 * h * g_v * max(fr.static, fr.coulomb) / 2.78
+    return float(max(fr.stribeck_velocity / 20.0, stiff))
 
 
 def _stderr(line: str) -> None:
@@ -84,7 +111,8 @@ def tune(
     bounds = {n: (lo, hi) for n, lo, hi in config.bounds}
     params = resolve(scenario, config.params, bounds, config.bound_factor, dist)
     objective = obj.Objective(params, config.weights, dist, config.remat)
-    train_loop = build(scenario.with_overrides({"friction.smoothing": config.smoothing}))
+    smoothing = default_smoothing(scenario) if config.smoothing is None else config.smoothing
+    train_loop = build(scenario.with_overrides({"friction.smoothing": smoothing}))
     exact_loop = build(scenario.with_overrides({"friction.smoothing": 0.0}))
     train_keys = obj.run_keys(config.seed, config.batch)
     held_keys = obj.run_keys(config.heldout_root, config.heldout_batch)
@@ -95,7 +123,7 @@ def tune(
     say(
         f"tuning {', '.join(params.names)}: batch {config.batch} x "
         f"{scenario.simulation.duration:g} s, objective window {list(scenario.window)} s, "
-        f"smoothing {config.smoothing:g} m/s, "
+        f"smoothing {smoothing:g} {velocity_unit(scenario)}, "
         f"{'distribution' if dist is not None else 'fixed scenario'}"
     )
     t_start = time.perf_counter()
@@ -220,7 +248,11 @@ def tune(
             "grid": grid_record,
             "optimisation": _optimisation(result, params),
             "settings": config.to_dict(),
-            "friction_smoothing_m_per_s": {"training": config.smoothing, "evaluation": 0.0},
+            "friction_smoothing": {
+                "training": smoothing,
+                "evaluation": 0.0,
+                "unit": velocity_unit(scenario),
+            },
             "distribution": None if dist is None else dist.to_dict(),
             "seeds": {
                 "training": {"root_seed": config.seed, "runs": [0, config.batch - 1]},

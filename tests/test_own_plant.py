@@ -1,0 +1,145 @@
+"""Bring your own plant: a plant defined only in this file (a carriage on an incline, with a
+non-zero equilibrium input) goes through simulate, jax.grad, the Monte Carlo and the tuner
+without touching jaxftc; the README's example plant (docs/examples/own_plant.py) runs too."""
+
+import importlib.util
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxftc
+from jaxftc.plants import Parameter, Plant, State
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class InclineParams(NamedTuple):
+    mass: jax.Array  # kg
+    slope: jax.Array  # g sin(alpha), m/s^2
+
+
+@dataclass(frozen=True)
+class Incline(Plant):
+    """M dv/dt = u - F(v) - M g sin(alpha): gravity drift, so the LQR equilibrium needs u0."""
+
+    name: ClassVar = "test_incline"
+    title: ClassVar = "carriage on an incline"
+    states: ClassVar = (State("position", "m"), State("velocity", "m/s"))
+    parameters: ClassVar = (
+        Parameter("mass", 2.0, "kg", "M", plant_default=2.2),
+        Parameter("slope", 1.0, "m/s^2", "g sin(alpha)"),
+    )
+    Params: ClassVar = InclineParams
+    velocity_index: ClassVar = 1
+    input_unit: ClassVar = "N"
+    output_name, output_unit = "position", "m"
+    excursion_name, excursion_unit = "velocity", "m/s"
+    divergence_limits: ClassVar = (2.0, math.inf)
+
+    def drift(self, x, p):
+        return (x[1], -p.slope + 0.0 * x[1])
+
+    def input_field(self, x, p):
+        return (jnp.zeros_like(p.mass), 1.0 / p.mass)
+
+    def disturbance_field(self, x, p):
+        return (jnp.zeros_like(p.mass), jnp.zeros_like(p.mass))
+
+    def decoupled_output(self, x, p):
+        return x[1]
+
+    def tracked_output(self, x):
+        return x[0]
+
+    def reference_state(self, r, r_dot):
+        return (r, r_dot)
+
+    def equilibrium(self, p):
+        return np.zeros(2), float(p.mass * p.slope)
+
+    def scenario_defaults(self):
+        return {
+            "friction": {"coulomb": 0.5, "static": 0.8, "viscous": 1.0, "stribeck_velocity": 0.02},
+            "reference": {"kind": "sine", "amplitude": 0.1, "period": 4.0, "feedforward": True},
+            "controller": {"state_weight": [1e3, 1.0], "input_weight": 1e-2},
+            "noise": {"state_std": [1e-5, 1e-3]},
+            "disturbance": {"std": 0.0},
+            "simulation": {"duration": 8.0},
+            "compensator": {"switch_on": 4.0},
+        }
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return jaxftc.default_scenario(Incline())
+
+
+def test_design_and_lqr_follow_the_plant(scenario):
+    loop = jaxftc.build(scenario)
+    a, b = jaxftc.lqr.linearize(Incline(), (2.0, 1.0))
+    np.testing.assert_allclose(a, [[0, 1], [0, 0]], atol=1e-15)
+    np.testing.assert_allclose(b, [[0], [0.5]], atol=1e-15)
+    assert loop.params.gain.shape == (2,) and np.all(np.asarray(loop.params.gain) > 0)
+
+
+def test_simulate_compensates(scenario):
+    rmse = {}
+    for kind in ("none", "nlga"):
+        _, m = jaxftc.simulate(scenario.with_overrides({"compensator.kind": kind}))
+        assert not (bool(m.diverged) or bool(m.nonfinite))
+        rmse[kind] = float(m.tracking_rmse)
+    assert rmse["nlga"] < rmse["none"]
+
+
+def test_grad_through_the_loop_matches_finite_differences(scenario):
+    loop = jaxftc.build(scenario.with_overrides({"friction.smoothing": 1e-2}))
+    key = jax.random.key(1)
+
+    def rmse(beta):
+        f = loop.params.filter._replace(forgetting_factor=beta)
+        return jaxftc.rollout_metrics(loop.replace(filter=f), key).tracking_rmse
+
+    g = float(jax.jit(jax.grad(rmse))(12.0))
+    f = jax.jit(rmse)
+    h = 1e-4
+    fd = float((f(12.0 + h) - f(12.0 - h)) / (2 * h))
+    assert g != 0 and g == pytest.approx(fd, rel=1e-4)
+
+
+def test_monte_carlo_and_tuning_run_on_it(scenario, tmp_path):
+    montecarlo = pytest.importorskip("montecarlo")
+    tuning = pytest.importorskip("tuning")
+    table = {"runs": 6, "chunk_size": 3, "duration": 2.0, "envelope_runs": 2}
+    table["plant.mass"] = {"family": "uniform", "low": 0.9, "high": 1.1}
+    cfg = montecarlo.from_tables(scenario, table)
+    summary = montecarlo.run(cfg, tmp_path / "mc", progress=False)
+    assert summary["runs"] == 6 and summary["compensators"]["nlga"]["failure_rate"] == 0.0
+    cols = montecarlo.report.read_csv(tmp_path / "mc" / "runs.csv")
+    assert np.all((cols["plant.mass"] >= 0.9) & (cols["plant.mass"] <= 1.1))
+
+    run_scenario, dist = tuning.monte_carlo_setting(scenario, {"duration": 2.0})
+    config = tuning.TuningConfig(steps=3, batch=2, heldout_batch=2, grid=0)
+    result = tuning.tune(run_scenario, config, dist, out=tmp_path / "tune", log=None)
+    assert set(result["tuned"]) == {"filter.forgetting_factor", "filter.bandwidth"}
+    assert (tmp_path / "tune" / "tuned.toml").exists()
+
+
+def test_the_readme_example_plant_runs():
+    path = ROOT / "docs" / "examples" / "own_plant.py"
+    spec = importlib.util.spec_from_file_location("own_plant", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    s = jaxftc.default_scenario(example.Arm()).with_overrides(
+        {"simulation.duration": 8.0, "compensator.switch_on": 4.0}
+    )
+    rmse = {}
+    for kind in ("none", "nlga"):
+        _, m = jaxftc.simulate(s.with_overrides({"compensator.kind": kind}))
+        rmse[kind] = float(m.tracking_rmse)
+    assert rmse["nlga"] < rmse["none"]
