@@ -50,12 +50,9 @@ def model_velocity_update(
 
 
 def model_friction(filtered_velocity: Array, p: ModelCompensatorParams) -> Array:
-    """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N."""
-    return (
-        p.coulomb * smooth_sign(filtered_velocity, p.smoothing)
-        + p.viscous * filtered_velocity
-        + p.offset
-    )
+    """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N (without the
+    constant ``p.offset``, which the rollout adds where the scenario has one)."""
+    return p.coulomb * smooth_sign(filtered_velocity, p.smoothing) + p.viscous * filtered_velocity
 
 
 def one_hot(kind: str, dtype=jnp.float32) -> Array:

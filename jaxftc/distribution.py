@@ -442,6 +442,8 @@ def sample(dist: Distribution, loop: ClosedLoop, key: Array) -> tuple[ClosedLoop
         viscous=common * value("friction.viscous", fr.viscous),
         stribeck_velocity=value("friction.stribeck_velocity", fr.stribeck_velocity),
     )
+    if "friction.offset" in draws:
+        loop = loop.with_config(friction_offset=True)
     noise_std = p.noise_std * draws["noise_std"] if "noise_std" in draws else p.noise_std
     initial_state = p.initial_state
     for j, state in enumerate(loop.config.plant.state_names):

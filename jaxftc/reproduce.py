@@ -77,6 +77,12 @@ def _formatter(values):
     return lambda v: f"{v:.{decimals}f}"
 
 
+def _spread(fmt, value: float) -> str:
+    """A std in its column's format, or with two significant digits where that shows 0."""
+    text = fmt(value)
+    return f"{value:.2g}" if value != 0 and float(text) == 0 else text
+
+
 def _markdown(rows, sweep, n_seeds, window, switch_on, claims, claims_sweep, plant) -> str:
     y, f, e = plant.output_unit, plant.input_unit, plant.excursion_unit
     out = [
@@ -103,7 +109,7 @@ def _markdown(rows, sweep, n_seeds, window, switch_on, claims, claims_sweep, pla
     names = ("tracking_rmse", "nlga_estimate_rmse", "model_estimate_rmse")
     fmt = {k: _formatter([s[f"{k}_mean"] for s in sweep.values()]) for k in names}
     for kind, s in sweep.items():
-        cells = [f"{fmt[k](s[f'{k}_mean'])} ± {fmt[k](s[f'{k}_std'])}" for k in names]
+        cells = [f"{fmt[k](s[f'{k}_mean'])} ± {_spread(fmt[k], s[f'{k}_std'])}" for k in names]
         out.append(f"| {kind} | " + " | ".join(cells) + " |")
     out += ["", "| claim | this seed | seeds of the sweep where it holds |", "|---|---|---|"]
     for name, text in claims_text(plant).items():

@@ -19,6 +19,7 @@ the plant over ``[t_k, t_k + T]`` by RK4 with ``u_k`` and the disturbance ``d_k`
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -44,7 +45,7 @@ class LoopParams(NamedTuple):
     friction_offset: Array  # constant offset force added to the plant's friction, N
     filter: af.FilterParams
     gain: Array  # state feedback K, (n,)
-    max_input: Array  # saturation of the applied u (inf: none)
+    max_input: Array  # saturation of the applied u (LoopConfig.saturated)
     model_compensator: compensators.ModelCompensatorParams
     compensator: Array  # one-hot over compensators.KINDS
     switch_on: Array  # s
@@ -55,7 +56,7 @@ class LoopParams(NamedTuple):
     sample_time: Array  # s
     window_start: Array  # s
     window_stop: Array  # s
-    state_limit: Array  # (n,) |x_j| past which the run is declared diverged
+    state_limit: Array  # (n,) |x_j| past which the run is diverged (LoopConfig.limited_states)
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,15 @@ class LoopConfig:
     n_steps: int
     substeps: int
     feedforward: bool = False
+    saturated: bool = False
+    """Whether ``u`` is clipped to ``max_input`` (a finite ``controller.max_input`` at build)."""
+    friction_offset: bool = False
+    """Whether the constant friction offset (and the model compensator's) is added: a non-zero
+    ``friction.offset`` or ``compensator.model_offset`` at build, or a distribution that draws
+    the offset. Otherwise those two leaves are not read (they cost about 7 % per step)."""
+    limited_states: tuple[int, ...] = ()
+    """The states checked against ``state_limit`` (its finite entries at build; the limits
+    themselves are leaves). Fixed at build so that unchecked states cost nothing per step."""
     noise_stream: str = "per_step"
     """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s ``n + 1`` values
     from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
@@ -221,6 +231,9 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         s.n_steps,
         s.simulation.substeps,
         feedforward=s.reference.feedforward,
+        saturated=math.isfinite(s.controller.max_input),
+        friction_offset=fr.offset != 0 or cp.model_offset not in (None, 0.0),
+        limited_states=tuple(j for j, v in enumerate(s.simulation.state_limit) if math.isfinite(v)),
     )
     return ClosedLoop(config, params)
 
@@ -228,7 +241,8 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
 def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:
     """The friction force on the plant at state ``x`` and friction state ``z`` (with offset)."""
     v = x[cfg.plant.velocity_index]
-    return friction.friction_force(cfg.friction_model, v, z, p.friction) + p.friction_offset
+    force = friction.friction_force(cfg.friction_model, v, z, p.friction)
+    return force + p.friction_offset if cfg.friction_offset else force
 
 
 def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> tuple:
@@ -236,7 +250,8 @@ def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> 
     # then a contiguous batch array, and XLA fuses the stages without gathers or concatenations.
     n = cfg.plant.n_states
     x, z = w[:n], w[n]
-    f = plant_friction(cfg, p, x, z)
+    # Without the constant offset: integrate_plant takes it out of u once per sample.
+    f = friction.friction_force(cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction)
     dz = friction.friction_state_rate(
         cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction
     )
@@ -267,6 +282,9 @@ def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
     stacked = not isinstance(w, tuple)
     v = tuple(w[j] for j in range(cfg.plant.n_states + 1)) if stacked else w
     h = p.sample_time / cfg.substeps
+
+    if cfg.friction_offset:  # the plant sees u - F: a constant part of F shifts u, once
+        u = u - p.friction_offset
 
     def rhs(y):
         return _plant_rhs(cfg, p, y, u, d)
@@ -351,11 +369,15 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             c.model_velocity, xm[vi], p.model_compensator, p.sample_time, decay=model_decay
         )
         f_model = compensators.model_friction(v_model, p.model_compensator)
+        if cfg.friction_offset:
+            f_model = f_model + p.model_compensator.offset
         f_true = plant_friction(cfg, p, x, z)
         on = t >= p.switch_on
         estimates = {"nlga": f_nlga, "model": f_model, "oracle": f_true}
         f_comp = jnp.where(on, compensators.select(p.compensator, estimates), zero)
-        u = jnp.clip(f_comp - feedback, -p.max_input, p.max_input)
+        u = f_comp - feedback
+        if cfg.saturated:
+            u = jnp.clip(u, -p.max_input, p.max_input)
         # M1, M2 of the generic design (paper Eq. 14-15), by forward-mode autodiff.
         m1, m2 = out.m1(xm, p.nominal), out.m2(xm, u, p.nominal)
         filt = af.update(c.filter, out.output(xm, p.nominal), m1, m2, coeffs)
@@ -366,7 +388,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             finite = finite & jnp.isfinite(wi)
         nonfinite = c.nonfinite | ~finite
         diverged = c.diverged
-        for j in range(nx):
+        for j in cfg.limited_states:
             diverged = diverged | (jnp.abs(x[j]) > p.state_limit[j])
         failed = nonfinite | diverged
         w_next = tuple(jnp.where(failed, a, b) for a, b in zip(c.w, w_next, strict=True))

@@ -236,8 +236,10 @@ def _command(args, cfg, directory, resume) -> int:
         print(Path(directory, "summary.json").read_text(), end="")
     else:
         per = summary["compensators"]
+        unit = cfg.scenario.plant_model.output_unit
         line = ", ".join(
-            f"{c} {per[c]['tracking_rmse']['median']:.4g} m ({per[c]['failure_rate']:.1%} failed)"
+            f"{c} {per[c]['tracking_rmse']['median']:.4g} {unit} "
+            f"({per[c]['failure_rate']:.1%} failed)"
             for c in per
         )
         print(f"median tracking RMSE: {line} -> {directory}", file=sys.stderr)

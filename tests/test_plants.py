@@ -110,10 +110,10 @@ def test_linear_axis_uses_the_published_cascade_and_its_saturation():
     s = jaxftc.default_scenario("linear_axis")
     np.testing.assert_allclose(s.controller.gain, ref.linear_axis_gain(), rtol=1e-12)
     assert s.controller.max_input == pytest.approx(351.5)
-    loop = jaxftc.build(s)
+    loop = jaxftc.build(s.with_overrides({"initial.state": [0.0, 0.0]}))
     traj, _ = jax.jit(jaxftc.rollout)(loop, jax.random.key(0))
     u = np.asarray(traj.control)
-    assert np.max(np.abs(u)) == pytest.approx(351.5)  # the start-up step saturates
+    assert np.max(np.abs(u)) == pytest.approx(351.5)  # a start from rest saturates
 
 
 # The loops of PLANTS.md's sanity checks, noise-free, with tanh(v/eps) friction: two_mass needs
@@ -127,12 +127,14 @@ CONVERGENCE = {
 
 
 def _noise_free(name, eps, **extra):
+    """The default scenario without noise, started at rest as the reference loops are."""
     n = plants.get(name).n_states
     return jaxftc.default_scenario(name).with_overrides(
         {
             "noise.state_std": [0.0] * n,
             "disturbance.std": 0.0,
             "friction.smoothing": eps,
+            "initial.state": [0.0] * n,
             **extra,
         }
     )

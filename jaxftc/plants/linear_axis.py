@@ -105,6 +105,9 @@ class LinearAxis(Plant):
             },
             "noise": {"state_std": [1e-6, 1e-3]},
             "disturbance": {"std": 0.0},
+            # On the reference at t = 0 (the sine's speed 2 pi A / T), so that runs measured
+            # from t = 0 (the Monte Carlo's) see the friction, not a saturated start-up.
+            "initial": {"state": [0.0, 2 * math.pi * 0.1 / 5.0]},
         }
 
     def default_distribution(self):

@@ -113,6 +113,8 @@ class TwoMass(Plant):
             "controller": {"state_weight": [10.0, 0.1, 10.0, 0.1], "input_weight": 10.0},
             "noise": {"state_std": [1e-4, 1e-2, 1e-4, 1e-2]},
             "disturbance": {"std": 5e-3},
+            # On the reference at t = 0 (the sine's speed 2 pi A / T, shaft untwisted).
+            "initial": {"state": [0.0, 2 * math.pi / 10.0, 0.0, 2 * math.pi / 10.0]},
         }
 
     def default_distribution(self):
