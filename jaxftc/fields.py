@@ -101,10 +101,11 @@ def number(path: str, value: Any, meta, integer: bool = False):
         if math.isnan(value) or (math.isinf(value) and not meta["allow_inf"]):
             raise ScenarioError(f"{path} = {value!r}: must be finite ({describe(meta)})")
     low, high = meta["low"], meta["high"]
+    rule = ("an integer " if integer else "") + describe(meta)
     if low is not None and (value < low or (meta["low_open"] and value == low)):
-        raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
+        raise ScenarioError(f"{path} = {value!r}: must be {rule}")
     if high is not None and value > high:
-        raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
+        raise ScenarioError(f"{path} = {value!r}: must be {rule}")
     return value
 
 

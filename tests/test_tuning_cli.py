@@ -39,7 +39,7 @@ TINY = [
     [
         (["--params", "filter.foo"], "unknown parameter 'filter.foo'"),
         (["--params", "filter.beta,nominal.cart_mass"], "'nominal.cart_mass' cannot be tuned"),
-        (["--learning-rate", "0"], "tuning.learning_rate = 0.0: must be a number > 0"),
+        (["--learning-rate", "0"], "tuning.learning_rate = 0.0: must be > 0"),
         (["--learning-rate", "-0.5"], "tuning.learning_rate = -0.5"),
         (["--steps", "0"], "tuning.steps = 0: must be an integer >= 1"),
         (["--steps", "-4"], "tuning.steps = -4"),

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from jaxftc import ScenarioError
+from jaxftc.fields import coerce, number, spec
 
 TERMS = ("friction_estimate", "tracking", "control_effort")
 """Loss terms (batch means of per-run mean squares over the scenario's metrics window):
@@ -160,35 +161,22 @@ def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
+# The rules of the [tuning] table, checked by jaxftc's one field validator (jaxftc.fields).
 def _int(key: str, value, low: int) -> int:
-    if isinstance(value, float) and value.is_integer():
-        value = int(value)
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ScenarioError(f"tuning.{key} = {value!r}: must be an integer >= {low}")
-    return value
+    return number(f"tuning.{key}", value, spec(None, int, low=low).metadata, integer=True)
 
 
 def _float(key: str, value, low: float, *, inf: bool = False, zero: bool = False) -> float:
-    rule = (">= " if zero else "> ") + f"{low:g}" + (" (inf allowed)" if inf else "")
-    if not _is_number(value):
-        raise ScenarioError(f"tuning.{key} = {value!r}: must be a number {rule}")
-    value = float(value)
-    bad = math.isnan(value) or (math.isinf(value) and not inf)
-    if bad or value < low or (value == low and not zero):
-        raise ScenarioError(f"tuning.{key} = {value!r}: must be a number {rule}")
-    return value
+    meta = spec(None, float, low=low, low_open=not zero, allow_inf=inf).metadata
+    return number(f"tuning.{key}", value, meta)
 
 
 def _bool(key: str, value) -> bool:
-    if not isinstance(value, bool):
-        raise ScenarioError(f"tuning.{key} = {value!r}: must be true or false")
-    return value
+    return coerce(f"tuning.{key}", value, spec(None, bool).metadata)
 
 
 def _choice(key: str, value, choices) -> str:
-    if value not in choices:
-        raise ScenarioError(f"tuning.{key} = {value!r}: must be one of {', '.join(choices)}")
-    return value
+    return coerce(f"tuning.{key}", value, spec(None, str, choices=tuple(choices)).metadata)
 
 
 def _names(value) -> tuple[str, ...]:

@@ -190,10 +190,11 @@ def tune(
     )
     timing["evaluate_s"] = time.perf_counter() - t0
     h = evaluation["heldout_exact"]
+    force_unit = scenario.plant_model.input_unit
     say(
         f"held-out ({config.heldout_batch} runs, exact friction): friction-estimate RMS "
-        f"{h['initial']['friction_estimate_rms']:.4g} N (initial) -> "
-        f"{h['tuned']['friction_estimate_rms']:.4g} N (tuned), "
+        f"{h['initial']['friction_estimate_rms']:.4g} {force_unit} (initial) -> "
+        f"{h['tuned']['friction_estimate_rms']:.4g} {force_unit} (tuned), "
         f"{h['friction_estimate_rms_reduction_percent']:.1f} % lower"
     )
 
