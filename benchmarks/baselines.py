@@ -1,16 +1,16 @@
 """What a user would write without jaxftc: the same filter and closed loop in NumPy, in pure
-Python and with python-control, written from MODEL.md (not from jaxftc's code).
+Python and with python-control, written from docs/model.md (not from jaxftc's code).
 
 Every implementation here takes its parameters from a built :class:`jaxftc.ClosedLoop` (or
 :class:`jaxftc.adaptive_filter.FilterParams`) so the benchmarks compare like with like, and the
 noise and disturbance realisation of the jaxftc rollout (:func:`realisation`) so that the
 trajectories can be cross-checked sample by sample.
 
-Conventions shared with jaxftc (MODEL.md, ``jaxftc.rollout`` module docstring): at sample ``k``
+Conventions shared with jaxftc (docs/model.md, ``jaxftc.rollout`` module docstring): at sample ``k``
 the state is measured with noise, ``u_k = -K (x_meas - x_ref) + F_comp`` with the filter's
 estimate from the samples before ``k``, the filter is updated with ``(y_k, M1_k, M2_k)``, and the
 plant is integrated over the sample by RK4 with ``u_k`` and ``d_k`` held. The filter uses the
-simplified ``M1 = 1/(M + m)``, ``M2 = u/(M + m)`` (MODEL.md) rather than automatic
+simplified ``M1 = 1/(M + m)``, ``M2 = u/(M + m)`` (docs/model.md) rather than automatic
 differentiation, which makes the comparison an independent check of jaxftc's NLGA design too.
 """
 

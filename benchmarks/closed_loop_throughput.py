@@ -9,7 +9,7 @@ filter, compensation, one RK4 step of the plant with the input and pivot torque 
 - jaxftc: ``jax.vmap(jaxftc.rollout_metrics, in_axes=(None, 0))(loop, keys)``, compiled once
   per shape; on one XLA CPU device, and with the keys sharded over all devices
   (``NamedSharding`` over a 1-D mesh). It draws its own noise (threefry) inside.
-- NumPy: ``baselines.numpy_closed_loop``, the loop from MODEL.md vectorised over the batch, one
+- NumPy: ``baselines.numpy_closed_loop``, the loop from docs/model.md vectorised over the batch, one
   Python iteration per sample, drawing its noise with NumPy's PCG64 (the same count of normals).
   It does less than the rollout (only the NLGA compensator, no divergence checks): the
   comparison favours NumPy.

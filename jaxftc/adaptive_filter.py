@@ -1,4 +1,4 @@
-"""NLGA adaptive filter: least squares with forgetting factor (paper Eq. 11-12, MODEL.md).
+"""NLGA adaptive filter: least squares with forgetting factor (paper Eq. 11-12, docs/model.md).
 
 Continuous-time filter, for the decoupled output ``y = xbar`` with ``dy/dt = M1 f + M2``::
 

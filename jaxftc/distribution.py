@@ -20,18 +20,19 @@ name                    reference value (``relative``)      perturbs
 ``initial.<state>``     (absolute only), state unit         that state's initial value
 ======================  ==================================  =====================================
 
-TOML format (one entry per parameter; a parameter left out keeps the plant's default)::
+TOML format (one entry per parameter; a parameter left out keeps the plant's default), here for
+the two-mass drive::
 
     [montecarlo]
-    "plant.cart_mass" = { family = "uniform", low = 0.9, high = 1.1 }     # x nominal M
+    "plant.motor_inertia" = { family = "uniform", low = 0.9, high = 1.1 }   # x nominal J_m
     "friction.coulomb" = { family = "lognormal", median = 1.2, sigma = 0.3 }
-    "initial.pole_angle" = { family = "truncated", mean = 0, std = 0.03, low = -0.05, high = 0.05 }
+    "initial.load_angle" = { family = "truncated", mean = 0, std = 0.03, low = -0.05, high = 0.05 }
 
     [montecarlo.plant]            # the same, as a sub-table
-    pole_length = 1.05            # a bare number: fixed, in the parameter's default mode
+    shaft_stiffness = 1.05        # a bare number: fixed, in the parameter's default mode
 
-and on the command line ``--set 'montecarlo.plant.cart_mass={family="normal", mean=1, std=0.02}'``
-(the value is TOML) or ``--set montecarlo.friction.coulomb=2``.
+and on the command line ``--set 'montecarlo.plant.load_inertia={family="normal", mean=1,
+std=0.02}'`` (the value is TOML) or ``--set montecarlo.friction.coulomb=2``.
 
 Families and their keys:
 
@@ -50,10 +51,8 @@ negative mass, a negative std) is refused.
 Mismatch is plant-only: the controller gain, the filter and ``params.nominal`` keep the nominal
 model. Friction ageing changes the plant's friction only: ``params.model_compensator`` keeps the
 coefficients it was built with (a stale model, as in practice). Each plant has a default
-distribution (:meth:`jaxftc.plants.Plant.default_distribution`; the cart-pole's: ``M``, ``m`` x
-U(0.9, 1.1), ``L`` x U(0.95, 1.05), ``Fc``, ``Fs``, ``Fv`` each x U(0.7, 2.0) independently,
-noise and disturbance std x U(0.5, 2), initial pole angle U(-0.05, 0.05) rad); every other
-parameter keeps the scenario's value.
+distribution (:meth:`jaxftc.plants.Plant.default_distribution`, listed in the README); every
+other parameter keeps the scenario's value.
 
 Each parameter draws from its own key, ``fold_in(key, j)`` with ``j`` its position in
 :func:`parameters` (the plant's default entries first, in its order, then the others):
@@ -369,7 +368,7 @@ class Distribution:
 
     def replace(self, **entries: Any) -> Distribution:
         """Copy with some entries replaced (tables, numbers or ParameterDistribution); names
-        with dots are passed as ``**{"plant.cart_mass": ...}``."""
+        with dots are passed as ``**{"plant.mass": ...}``."""
         table = {
             n: (d.to_dict() if isinstance(d, ParameterDistribution) else d)
             for n, d in entries.items()

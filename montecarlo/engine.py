@@ -151,19 +151,23 @@ def _to_host(tree):
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
 
 
+ENVELOPE_KINDS = ("nlga", "model")
+"""The compensators whose applied estimate :func:`envelope` records."""
+
+
 def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int):
     """Friction-estimate error over time for the first ``runs`` runs (decimated recording).
 
     Returns:
-        ``(time (k,), nlga_error (runs, k), model_error (runs, k), ok (runs, 2))``: the error
-        of the estimate each compensator applies (NLGA filter under the nlga compensator,
-        model-based estimate under the model compensator), in N; ``ok`` flags runs of those two
-        compensators that did not fail.
+        ``(time (k,), error, ok)``: ``error[kind]`` ``(runs, k)`` is the error of the estimate
+        each compensator of :data:`ENVELOPE_KINDS` applies (the NLGA filter's under ``nlga``,
+        the model-based estimate under ``model``), in the plant's force unit; ``ok[kind]``
+        ``(runs,)`` flags its runs that did not fail.
     """
     n = loop.config.n_steps
     every = max(d for d in range(1, max(n // samples, 1) + 1) if n % d == 0)
     loop = loop.with_config(noise_stream="per_step")
-    hots = selectors(("nlga", "model"), loop.params.sample_time.dtype)
+    hots = selectors(ENVELOPE_KINDS, loop.params.sample_time.dtype)
 
     def one(index):
         k_sample, k_noise = run_keys(jax.random.key(seed), index)
@@ -176,7 +180,9 @@ def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int):
         return jax.vmap(rec)(hots)
 
     traj, ok = jax.jit(jax.vmap(one))(jnp.arange(runs, dtype=jnp.uint32))
-    time = np.asarray(traj.time[0, 0])
-    nlga = np.asarray(traj.friction_estimate[:, 0] - traj.friction[:, 0])
-    model = np.asarray(traj.model_friction_estimate[:, 1] - traj.friction[:, 1])
-    return time, nlga, model, np.asarray(ok)
+    applied = {"nlga": traj.friction_estimate, "model": traj.model_friction_estimate}
+    error, good = {}, {}
+    for j, kind in enumerate(ENVELOPE_KINDS):
+        error[kind] = np.asarray(applied[kind][:, j] - traj.friction[:, j])
+        good[kind] = np.asarray(ok[:, j])
+    return np.asarray(traj.time[0, 0]), error, good

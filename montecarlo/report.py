@@ -250,17 +250,18 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
         save(fig, "ageing.png")
 
     if env is not None:
-        time, nlga, model, ok = env
+        time, error, ok = env
         fig, ax = plt.subplots(figsize=(7, 4))
-        for err, good, c in [(nlga, ok[:, 0], "nlga"), (model, ok[:, 1], "model")]:
-            e = err[good]
+        for c, err in error.items():
+            e = err[ok[c]]
             if e.shape[0]:
                 lo, med, hi = np.quantile(e, [0.05, 0.5, 0.95], axis=0)
                 ax.plot(time, med, color=colors[c], label=f"{c}: median")
                 ax.fill_between(time, lo, hi, color=colors[c], alpha=0.2, label=f"{c}: 5-95 %")
         ax.set_xlabel("time (s)")
         ax.set_ylabel(f"friction estimate - true friction ({f_unit})")
-        ax.set_title(f"Friction-estimate error over time ({nlga.shape[0]} runs)")
+        runs = next(iter(error.values())).shape[0]
+        ax.set_title(f"Friction-estimate error over time ({runs} runs)")
         ax.grid(alpha=0.3)
         ax.legend()
         save(fig, "friction_error_envelope.png")

@@ -1,11 +1,11 @@
 """Independent NumPy/SciPy reference for the ``two_mass`` and ``linear_axis`` plants.
 
-Written from ``/work/shared/PLANTS.md`` and ``/work/shared/MODEL.md`` only; it imports nothing
+Written from the model document (``docs/model.md``) only; it imports nothing
 from jaxftc, so tests can hold jaxftc against it.  Everything runs in continuous time (plant,
 controller, NLGA filter, the model-based compensator's low-pass) and is integrated with
 ``scipy.integrate.solve_ivp``.
 
-Conventions (PLANTS.md / MODEL.md):
+Conventions (docs/model.md):
 
 * friction on the sliding velocity ``v``:
   ``F(v) = [Fc + (Fs - Fc) exp(-(v/vs)^2)] tanh(v/eps) + Fv v + offset``;
@@ -32,7 +32,7 @@ from scipy.linalg import solve_continuous_are
 COMPENSATORS = ("none", "nlga", "model", "oracle")
 
 # --------------------------------------------------------------------------------------------
-# defaults (PLANTS.md)
+# defaults (docs/model.md)
 # --------------------------------------------------------------------------------------------
 
 TWO_MASS_NOMINAL = {
@@ -121,7 +121,7 @@ def _friction_scalar(v, fc, fs, fv, vs, off, eps):
 
 
 def model_compensation(v_f, friction: dict, epsilon: float = 1e-3):
-    """Model-based compensator (MODEL.md Eq. 17: Coulomb + viscous, + offset) on the filtered v."""
+    """Model-based compensator (paper Eq. 17: Coulomb + viscous, + offset) on the filtered v."""
     v_f = np.asarray(v_f, dtype=float)
     return (
         friction["coulomb"] * np.tanh(v_f / epsilon)

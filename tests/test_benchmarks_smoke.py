@@ -1,5 +1,5 @@
 """The benchmark baselines (benchmarks/baselines.py) are independent implementations of the
-filter and the closed loop, written from MODEL.md: they must agree with jaxftc on a tiny case.
+filter and the closed loop, written from docs/model.md: they must agree with jaxftc on a tiny case.
 That makes them a cross-check of jaxftc as well as a fair speed reference."""
 
 import importlib

@@ -1,4 +1,4 @@
-"""Adaptive filter: convergence to a constant fault at MODEL.md's rates, covariance bound."""
+"""Adaptive filter: convergence to a constant fault at docs/model.md's rates, covariance bound."""
 
 import jax
 import jax.numpy as jnp

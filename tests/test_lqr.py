@@ -1,4 +1,4 @@
-"""LQR: jacfwd linearisation against MODEL.md's hand-written A, B; gain against control.lqr."""
+"""LQR: jacfwd linearisation against docs/model.md's hand-written A, B; gain against control.lqr."""
 
 import dataclasses
 
@@ -43,7 +43,7 @@ def test_gain_equals_control_lqr_on_the_hand_a_b():
     Ah, Bh = hand_ab()
     Kref, _, _ = control.lqr(Ah, Bh, 10 * np.eye(4), np.eye(1))
     np.testing.assert_allclose(K, np.asarray(Kref).ravel(), rtol=1e-10)
-    # MODEL.md's printed values
+    # docs/model.md's printed values
     np.testing.assert_allclose(K, [-3.1623, -5.3506, -39.686, -7.4483], atol=1e-3)
 
 

@@ -1,4 +1,4 @@
-"""NLGA design: decoupling, detectability, M1/M2 against paper Eq. 14 and MODEL.md identities."""
+"""NLGA design: decoupling, detectability, M1/M2 against paper Eq. 14 and docs/model.md."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -36,7 +36,7 @@ def test_m1_matches_paper_eq14_and_its_simplification(design):
 
 
 def test_m2_simplifies_to_u_over_total_mass(design):
-    """Gravity and centripetal terms of L_n xbar cancel exactly (MODEL.md)."""
+    """Gravity and centripetal terms of L_n xbar cancel exactly (docs/model.md)."""
     M, m = P.cart_mass, P.pole_mass
     rng = np.random.default_rng(2)
     for x in states(seed=2):

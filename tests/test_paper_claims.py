@@ -1,6 +1,6 @@
 """The paper's claims under the documented defaults (issue 2's Must show), on seed 0.
 
-Nothing here is tuned: the defaults are the paper's and MODEL.md's. If a claim stopped holding,
+Nothing here is tuned: the defaults are the paper's and docs/model.md's. If a claim stopped holding,
 the test fails and the change that broke it needs explaining, not the test."""
 
 import jax
@@ -27,6 +27,6 @@ def test_default_scenario_reproduces_the_papers_claims():
     assert float(m.friction_estimate_rmse[n]) < float(m.model_friction_estimate_rmse[n])
     # the pole stays up
     assert float(jnp.max(m.max_abs_excursion_run)) < 0.2
-    # MODEL.md sanity range for the uncompensated loop and the estimate (not a target)
+    # docs/model.md sanity range for the uncompensated loop and the estimate (not a target)
     assert 0.08 < tracking["none"] < 0.14
     assert 0.08 < float(m.friction_estimate_rmse[n]) < 0.14

@@ -17,7 +17,7 @@ def _random_states(n, seed=0):
 
 
 def test_equations_of_motion_match_the_lagrangian_form():
-    """Paper Eq. 1 (MODEL.md): the accelerations of Eq. 2 satisfy both balance equations."""
+    """Paper Eq. 1 (docs/model.md): the accelerations of Eq. 2 satisfy both balance equations."""
     rng = np.random.default_rng(1)
     M, m, L, g = P
     for x in _random_states(20):

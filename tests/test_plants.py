@@ -79,7 +79,7 @@ def test_linear_axis_design_equals_the_hand_derivation():
 
 @dataclasses.dataclass(frozen=True)
 class _PushedAxis(LinearAxis):
-    """The axis with a disturbance force entering exactly like the input (PLANTS.md)."""
+    """The axis with a disturbance force entering exactly like the input (docs/model.md)."""
 
     name = "pushed_axis"
 
@@ -116,7 +116,7 @@ def test_linear_axis_uses_the_published_cascade_and_its_saturation():
     assert np.max(np.abs(u)) == pytest.approx(351.5)  # a start from rest saturates
 
 
-# The loops of PLANTS.md's sanity checks, noise-free, with tanh(v/eps) friction: two_mass needs
+# The loops of docs/model.md's sanity checks, noise-free, with tanh(v/eps) friction: two_mass needs
 # a wider eps (its motor-speed time constant J_m eps / Fs must be resolved by RK4).
 # The last number bounds the relative error at T = 0.5 ms (first order: about 2x per halving;
 # measured 5.5e-3 and 1.8e-2, the axis's 120 rad/s loop and its saturated start-up).
@@ -177,7 +177,7 @@ def test_sampled_loop_converges_to_the_continuous_time_loop(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONVERGENCE))
 def test_forty_second_sanity_loop_matches_the_reference(name):
-    """PLANTS.md's sanity check (eps = 1e-3, compensation from 20 s of 40 s) for every
+    """docs/model.md's sanity check (eps = 1e-3, compensation from 20 s of 40 s) for every
     compensator: jaxftc's 1 ms sampled loop against the continuous-time reference."""
     reference_loop = CONVERGENCE[name][0]
     h = 5e-5 if name == "two_mass" else 1e-3  # two_mass: RK4 must resolve J_m eps / Fs

@@ -1,9 +1,9 @@
 """Checks of the independent NumPy/SciPy reference (tests/reference_plants.py) itself.
 
-Physical invariants and design identities first (fast), then PLANTS.md's "Sanity check" numbers
+Physical invariants and design identities first (fast), then docs/model.md's "Sanity check" numbers
 from the 40 s continuous-time loops (slow; each loop takes 1-3 s, solutions cached per module).
 
-Tolerance on the PLANTS.md numbers: they are printed to 2 significant digits, so rounding alone
+Tolerance on the docs/model.md numbers: they are printed to 2 significant digits, so rounding alone
 accounts for up to about +-4 % (1.4 stands for 1.35..1.45); a further margin covers reasonable
 differences in how an independent loop is integrated (solver, smoothing of the saturation, where
 the window's grid falls).  +-15 % keeps the check meaningful: the compensators differ from each
@@ -19,7 +19,7 @@ from scipy.integrate import solve_ivp
 
 REL = 0.15
 
-# PLANTS.md "Sanity check": RMSE of tracked output - r over [20, 40) s, compensation from 20 s
+# docs/model.md "Sanity check": RMSE of tracked output - r over [20, 40) s, compensation from 20 s
 PLANTS_MD_TRACKING = {
     "two_mass": {"none": 1.4e-2, "model": 4.6e-3, "nlga": 4.9e-3, "oracle": 2.1e-3},
     "linear_axis": {"none": 2.9e-5, "model": 1.4e-5, "nlga": 1.5e-5, "oracle": 8.6e-6},
@@ -87,7 +87,7 @@ def test_default_parameters_are_the_plants_md_ones():
             "offset",
         }
     )
-    # resonance / anti-resonance quoted in PLANTS.md
+    # resonance / anti-resonance quoted in docs/model.md
     nm = d["nominal"]
     k, jm, jl = nm["shaft_stiffness"], nm["motor_inertia"], nm["load_inertia"]
     assert math.sqrt(k * (1 / jm + 1 / jl)) == pytest.approx(115, rel=0.01)
@@ -169,7 +169,7 @@ def test_two_mass_lqr_riccati_residual_and_stability():
     # the +10 % inertia plant is stable under the nominal gain too
     Ap, Bp = rp.two_mass_linearisation(rp.TWO_MASS_PLANT)
     assert np.max(np.linalg.eigvals(Ap - Bp @ K[None, :]).real) < -1.0
-    # PLANTS.md: peak torque about 0.13 N m, at t = 0 where x_ref jumps to [0, r', 0, r']
+    # docs/model.md: peak torque about 0.13 N m, at t = 0 where x_ref jumps to [0, r', 0, r']
     rd0 = 2 * math.pi / rp.TWO_MASS_REFERENCE["period"] * rp.TWO_MASS_REFERENCE["amplitude"]
     assert (K[1] + K[3]) * rd0 == pytest.approx(0.13, rel=0.05)
 
@@ -213,7 +213,7 @@ _CONSTANT_FRICTION = {
     [("two_mass", 0.015, 2.0), ("linear_axis", 7.5, 4.0)],
 )
 def test_nlga_recovers_a_constant_fault_with_an_exact_model(plant, offset, t_end):
-    """MODEL.md: M1b -> M1/lam, P -> beta N^2 / M1b^2, f_hat -> f = -F for a constant F."""
+    """docs/model.md: M1b -> M1/lam, P -> beta N^2 / M1b^2, f_hat -> f = -F for a constant F."""
     fr = dict(_CONSTANT_FRICTION, offset=offset)
     nominal = rp.TWO_MASS_PLANT if plant == "two_mass" else rp.LINEAR_AXIS_PLANT
     sol = _LOOPS[plant]("none", t_end=t_end, switch_on=t_end, nominal=nominal, friction=fr)
@@ -238,7 +238,7 @@ def test_compensation_is_off_before_switch_on():
 
 
 # ------------------------------------------------------------------------------------------
-# PLANTS.md sanity-check numbers (40 s loops)
+# docs/model.md sanity-check numbers (40 s loops)
 # ------------------------------------------------------------------------------------------
 
 

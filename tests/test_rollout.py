@@ -172,7 +172,7 @@ def _continuous_loop(loop, t_end):
         r = float(p.reference.amplitude) * t / float(p.reference.period)
         u = -K @ (x - np.array([r, 0, 0, 0])) - fhat
         y = float(xbar(x))
-        m1, m2 = 1.0 / nominal_mass, u / nominal_mass  # MODEL.md's closed forms
+        m1, m2 = 1.0 / nominal_mass, u / nominal_mass  # docs/model.md's closed forms
         n2 = 1 + m1f**2
         eps = (y - m1f * fhat - m2f - lam * yf) / n2
         dx = np.asarray(fx(x, u, fric(x[1])))

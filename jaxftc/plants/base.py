@@ -144,8 +144,9 @@ class Plant(abc.ABC):
         return np.zeros(self.n_states), 0.0
 
     def excursion(self, x) -> Array:
-        """The scalar whose peak the metrics report (``max_abs_excursion``)."""
-        return x[0]
+        """The scalar whose peak the metrics report (``max_abs_excursion``); default the
+        tracked output."""
+        return self.tracked_output(x)
 
     # -- scenario ----------------------------------------------------------------------------
     def scenario_defaults(self) -> dict[str, dict[str, Any]]:

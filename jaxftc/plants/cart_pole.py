@@ -195,7 +195,7 @@ class CartPole(Plant):
 
     State ``[cart_position, cart_velocity, pole_angle, pole_angular_velocity]``; tracked output
     the cart position; decoupled output the horizontal momentum over ``M + m`` (Eq. 13); LQR on
-    the upright linearisation at the origin (MODEL.md's ``A, B``)."""
+    the upright linearisation at the origin (docs/model.md's ``A, B``)."""
 
     name: ClassVar[str] = "cart_pole"
     title: ClassVar[str] = "cart-pole (the paper's)"
