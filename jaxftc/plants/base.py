@@ -178,6 +178,12 @@ class Plant(abc.ABC):
         return self.Params(*(jnp.asarray(np.float64(get(k)), dtype) for k in self.parameter_names))
 
 
+def uniform(low: float, high: float, relative: bool = True) -> dict:
+    """A ``uniform`` entry of a distribution table (:meth:`Plant.default_distribution`)."""
+    entry = {"family": "uniform", "low": low, "high": high}
+    return entry if relative else {**entry, "relative": False}
+
+
 def stack(fields) -> Array:
     """A tuple of scalars as one array (for the design checks and tests)."""
     return jnp.stack(jnp.broadcast_arrays(*fields))

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .base import Parameter, Plant, State, stack
+from .base import Parameter, Plant, State, stack, uniform
 
 
 class CartPoleParams(NamedTuple):
@@ -250,7 +250,7 @@ class CartPole(Plant):
         return x[2]
 
     def default_distribution(self):
-        u = _uniform
+        u = uniform
         return {
             "plant.cart_mass": u(0.9, 1.1),
             "plant.pole_mass": u(0.9, 1.1),
@@ -262,9 +262,5 @@ class CartPole(Plant):
             "friction.stribeck_velocity": {"family": "scenario"},
             "noise_std": u(0.5, 2.0),
             "disturbance_std": u(0.5, 2.0),
-            "initial.pole_angle": {"family": "uniform", "low": -0.05, "high": 0.05},
+            "initial.pole_angle": u(-0.05, 0.05),
         }
-
-
-def _uniform(low: float, high: float) -> dict:
-    return {"family": "uniform", "low": low, "high": high}

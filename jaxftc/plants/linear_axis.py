@@ -23,7 +23,7 @@ from typing import ClassVar, NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from .base import Parameter, Plant, State
+from .base import Parameter, Plant, State, uniform
 
 DRIVE_GAIN = 35.15  # N/V
 VOLTAGE_LIMIT = 10.0  # V
@@ -111,9 +111,7 @@ class LinearAxis(Plant):
         }
 
     def default_distribution(self):
-        def u(low, high):
-            return {"family": "uniform", "low": low, "high": high}
-
+        u = uniform
         return {
             "plant.mass": u(0.9, 1.1),
             "friction.coulomb": u(0.7, 2.0),

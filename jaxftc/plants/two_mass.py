@@ -22,7 +22,7 @@ from typing import ClassVar, NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from .base import Parameter, Plant, State
+from .base import Parameter, Plant, State, uniform
 
 
 class TwoMassParams(NamedTuple):
@@ -118,9 +118,7 @@ class TwoMass(Plant):
         }
 
     def default_distribution(self):
-        def u(low, high):
-            return {"family": "uniform", "low": low, "high": high}
-
+        u = uniform
         return {
             "plant.motor_inertia": u(0.9, 1.1),
             "plant.load_inertia": u(0.8, 1.2),
@@ -130,5 +128,5 @@ class TwoMass(Plant):
             "friction.viscous": u(0.7, 2.0),
             "noise_std": u(0.5, 2.0),
             "disturbance_std": u(0.5, 2.0),
-            "initial.load_angle": {"family": "uniform", "low": -0.05, "high": 0.05},
+            "initial.load_angle": u(-0.05, 0.05),
         }
