@@ -9,8 +9,19 @@ function, a tuple of names: ``simulate`` and ``reproduce`` accept and ignore the
 serves every command. jaxftc never imports those packages directly
 (:func:`~jaxftc.commandline.tool_commands`, :func:`~jaxftc.commandline.tool_sections`).
 
-Errors in the input (:class:`~jaxftc.scenario.ScenarioError`) become one line on stderr and
-exit code 2, before anything is compiled.
+Exit codes (the same for every command, tools included: :mod:`jaxftc.commandline`):
+
+==== =========================================================================================
+0    done
+2    bad input: an option, a scenario value, ``--config`` not a readable file, ``--out`` not a
+     writable directory, or a run whose recorded trajectory would not fit in the available
+     memory. One line on stderr (naming the field or option), before anything is compiled.
+3    the run failed: ``simulate``'s run went non-finite, or a state passed its divergence
+     limit (``simulation.state_limit``; where that is ``inf``, the plant's own
+     ``divergence_limits``, which the Monte Carlo uses: cart-pole 5 m and 1 rad). One line
+     says when and where; the outputs are written (``summary.json`` has ``failure``).
+130  interrupted (Ctrl-C)
+==== =========================================================================================
 """
 
 from __future__ import annotations
@@ -20,21 +31,25 @@ import json
 import sys
 import time
 from importlib import metadata
-from pathlib import Path
 
+from . import plants
 from .commandline import (
+    EXIT_FAILED,
     ArgumentParser,
     add_scenario_options,
+    check_memory,
     enable_dtype,
     load_scenario_args,
+    output_directory,
     run,
     tool_commands,
     tool_sections,
+    trajectory_bytes,
 )
+from .scenario import DEFAULT_PLANT
 
 
 def _cmd_scenario(args) -> int:
-    from . import plants
     from .scenario import ScenarioError, default
 
     if args.plant not in plants.names():
@@ -47,7 +62,12 @@ def _cmd_scenario(args) -> int:
 
 def _cmd_simulate(args) -> int:
     scenario, _ = load_scenario_args(args, tool_sections())
-    out = Path(args.out)
+    check_memory(
+        trajectory_bytes(scenario),
+        f"the recorded trajectory ({scenario.n_steps:.3g} samples)",
+        "lower simulation.duration or raise simulation.sample_time",
+    )
+    out = output_directory(args.out, "--out")
     enable_dtype(scenario.simulation.dtype)
 
     import jax
@@ -65,6 +85,7 @@ def _cmd_simulate(args) -> int:
     traj, metrics = jax.block_until_ready(compiled(loop, key))
     t2 = time.perf_counter()
     traj = jax.tree.map(np.asarray, traj)
+    failure = run_failure(traj, metrics, scenario)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "trajectory.npz", **traj._asdict())
     summary = record(
@@ -80,21 +101,22 @@ def _cmd_simulate(args) -> int:
         controller_gain_source="controller.gain" if scenario.controller.gain else "LQR",
         compile_s=t1 - t0,
         run_s=t2 - t1,
+        failure=failure,
     )
     write_json(out / "summary.json", summary)
     plots.trajectory(traj, scenario, out / "trajectory.png")
     m = summary["metrics"]
-    if m["nonfinite"] or m["diverged"]:
-        why = "went non-finite" if m["nonfinite"] else "passed the divergence limits"
+    if args.json:
+        print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
+    if failure is not None:
         hint = (
-            " (LuGre is stiff: raise simulation.substeps)"
+            "; LuGre is stiff: raise simulation.substeps"
             if scenario.friction.model == "lugre"
             else ""
         )
-        print(f"jaxftc: warning: the run {why} and was frozen there{hint}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(json.loads((out / "summary.json").read_text()), indent=2))
-    else:
+        print(f"jaxftc: failed: {failure['text']}{hint} (outputs in {out})", file=sys.stderr)
+        return EXIT_FAILED
+    if not args.json:
         plant = scenario.plant_model
         print(
             f"{plant.name}: tracking RMSE {m['tracking_rmse']:.4g} {plant.output_unit}, "
@@ -104,6 +126,93 @@ def _cmd_simulate(args) -> int:
             file=sys.stderr,
         )
     return 0
+
+
+def _state_text(plant, x) -> str:
+    return ", ".join(
+        f"{st.name} = {v:.4g} {st.unit}" for st, v in zip(plant.states, x, strict=True)
+    )
+
+
+def run_failure(traj, metrics, scenario) -> dict | None:
+    """When and where a recorded run failed, or ``None`` when it did not.
+
+    A run fails when its state goes non-finite (``metrics.nonfinite``) or passes
+    ``simulation.state_limit`` (``metrics.diverged``), or, for the states whose
+    ``simulation.state_limit`` is ``inf``, the plant's ``divergence_limits`` (checked here on
+    the recorded state, the Monte Carlo's criterion). The loop freezes a failed run's state
+    (:func:`~jaxftc.rollout.rollout`), so a non-finite step shows as the first sample from
+    which the recorded state stops changing.
+
+    Args:
+        traj: the recorded :class:`~jaxftc.rollout.Trajectory` as NumPy arrays.
+        metrics: its :class:`~jaxftc.metrics.Metrics`.
+        scenario: the scenario it ran.
+
+    Returns:
+        ``{"reason", "time_s", "state", "text"}``: ``reason`` is ``"nonfinite"`` or
+        ``"diverged"``, ``time_s`` the time of the first failed sample (for a non-finite step:
+        of the last finite state, from which it stepped), ``state`` the state there, ``text``
+        one line saying it.
+    """
+    import numpy as np
+
+    plant = scenario.plant_model
+    state, times = np.asarray(traj.state), np.asarray(traj.time)
+    limits = np.asarray(scenario.simulation.state_limit, np.float64)
+    own = np.where(np.isfinite(limits), np.inf, np.asarray(plant.divergence_limits, np.float64))
+    nonfinite, diverged = bool(metrics.nonfinite), bool(metrics.diverged)
+
+    def first_over(bound):
+        over = np.abs(state) > bound[None, :]
+        rows = np.flatnonzero(over.any(axis=1))
+        if rows.size == 0:
+            return None
+        k = int(rows[0])
+        return k, int(np.flatnonzero(over[k])[0])
+
+    events = []  # (sample, reason, what happened there)
+    if nonfinite or diverged:
+        changed = np.flatnonzero(np.any(state[1:] != state[:-1], axis=1))
+        frozen = int(changed[-1]) + 1 if changed.size else 0
+    if nonfinite:
+        t = float(times[frozen])
+        step = scenario.simulation.sample_time
+        events.append(
+            (
+                frozen,
+                "nonfinite",
+                f"went non-finite in the step from t = {t:.6g} s to {t + step:.6g} s "
+                f"(the state was frozen at its last finite value)",
+            )
+        )
+    for bound, name in ((limits, "simulation.state_limit"), (own, "the plant's divergence limit")):
+        found = first_over(bound) if bound is own or diverged else None
+        if found is None:
+            continue
+        k, j = found
+        st = plant.states[j]
+        note = (
+            " (simulation.state_limit is inf there: set it to choose another)"
+            if bound is own
+            else ""
+        )
+        events.append(
+            (
+                k,
+                "diverged",
+                f"diverged at t = {float(times[k]):.6g} s: |{st.name}| = {abs(state[k, j]):.6g} "
+                f"{st.unit} > {bound[j]:g} {st.unit}, {name}{note}",
+            )
+        )
+    if not events:
+        return None
+    events.sort(key=lambda e: e[0])
+    k, reason = events[0][0], events[0][1]
+    x = [float(v) for v in state[k]]
+    text = "the run " + "; then ".join(e[2] for e in events)
+    text += f"; state at t = {float(times[k]):.6g} s: {_state_text(plant, x)}"
+    return {"reason": reason, "time_s": float(times[k]), "state": x, "text": text}
 
 
 def _cmd_reproduce(args) -> int:
@@ -143,9 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print a plant's complete default scenario as TOML")
     p.add_argument(
         "--plant",
-        default="cart_pole",
+        default=DEFAULT_PLANT,
         metavar="NAME",
-        help="plant: cart_pole, two_mass, linear_axis (or one registered from Python)",
+        help=f"plant: {', '.join(plants.names())} (or one registered from Python)",
     )
     p.set_defaults(func=_cmd_scenario)
 

@@ -4,22 +4,33 @@ Used by ``jaxftc`` itself (:mod:`jaxftc.cli`) and by the tools that add subcomma
 the ``jaxftc.commands`` entry-point group (see :func:`tool_commands`), so that all of them read
 ``--config``/``--set`` the same way, print help the same way, and turn bad input into one line on
 stderr and exit code 2.
+
+Exit codes (:data:`EXIT_USAGE`, :data:`EXIT_FAILED`, :data:`EXIT_INTERRUPTED`): 0 done; 2 bad
+input (an option, a scenario value, a path, or a run too big for the memory), refused before
+anything is compiled; 3 the run failed (non-finite or diverged; its outputs are written); 130
+interrupted (Ctrl-C; what was finished is kept).
 """
 
 from __future__ import annotations
 
 import argparse
 import inspect
+import math
+import os
 import re
 import sys
 from collections.abc import Callable
 from importlib import metadata
+from pathlib import Path
 
 from .scenario import ScenarioError
 
 EXIT_USAGE = 2
 """Exit code of bad input: a bad option, scenario file or value (as argparse's own)."""
+EXIT_FAILED = 3
+"""Exit code of a run that failed: it went non-finite or diverged (its outputs are written)."""
 EXIT_INTERRUPTED = 130
+"""Exit code of Ctrl-C (128 + SIGINT, as a shell reports it)."""
 COMMANDS_GROUP = "jaxftc.commands"
 """Entry-point group of the tools' subcommands: each names an ``add_parser(subparsers)``."""
 
@@ -100,10 +111,160 @@ def add_scenario_options(parser: argparse.ArgumentParser) -> None:
 
 
 def load_scenario_args(args, extra_sections=()):
-    """Validated ``(scenario, extras)`` from ``--config``/``--set`` (see :func:`scenario.load`)."""
+    """Validated ``(scenario, extras)`` from ``--config``/``--set`` (see :func:`scenario.load`);
+    ``--config`` is checked first with :func:`input_file`."""
     from .scenario import load
 
+    if args.config is not None:
+        input_file(args.config, "--config")
     return load(args.config, args.overrides, extra_sections)
+
+
+def _reason(e: OSError) -> str:
+    return e.strerror or type(e).__name__
+
+
+def input_file(path, option: str = "--config") -> Path:
+    """``path`` checked to be an existing, readable regular file.
+
+    Raises:
+        ScenarioError: one line naming ``option`` and the path.
+    """
+    p = Path(path)
+    where = f"{option} {str(p)!r}"
+    try:
+        if not p.exists():
+            raise ScenarioError(f"{where}: file not found")
+        if p.is_dir():
+            raise ScenarioError(f"{where}: is a directory, not a file")
+        if not p.is_file():
+            raise ScenarioError(f"{where}: not a regular file")
+        with open(p, "rb") as f:
+            f.read(1)
+    except OSError as e:
+        raise ScenarioError(f"{where}: cannot be read ({_reason(e)})") from None
+    return p
+
+
+def output_directory(path, option: str = "--out") -> Path:
+    """``path`` checked to be a directory this process can create and write in, before
+    anything is computed, so that a run never computes for minutes and then finds it cannot
+    write its outputs.
+
+    The missing directories are created, a probe file is written in ``path`` and removed, and
+    the directories created are removed again: the file system is left as it was (the
+    command creates the directory when it writes).
+
+    Raises:
+        ScenarioError: one line naming ``option`` and the path: it (or a parent) is an existing
+            file, or it cannot be created or written.
+    """
+    p = Path(path)
+    where = f"{option} {str(p)!r}"
+    missing = []
+    for parent in (p, *p.parents):
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                what = "is" if parent == p else f"is under {str(parent)!r}, which is"
+                raise ScenarioError(f"{where}: {what} an existing file, not a directory")
+            break
+        missing.append(parent)
+    try:
+        for d in reversed(missing):
+            try:
+                d.mkdir()
+            except OSError as e:
+                raise ScenarioError(
+                    f"{where}: cannot create the directory {str(d)!r} ({_reason(e)})"
+                ) from None
+        probe = p / f".jaxftc-write-probe-{os.getpid()}"
+        try:
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            raise ScenarioError(f"{where}: cannot write in the directory ({_reason(e)})") from None
+    finally:
+        for d in missing:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+    return p
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this process may still allocate: ``MemAvailable`` (Linux), else the
+    physical memory, capped by a cgroup (v2) limit; ``None`` when unknown."""
+    found = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    found = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    if found is None:
+        try:
+            found = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            return None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        used = Path("/sys/fs/cgroup/memory.current").read_text().strip()
+        if limit != "max":
+            found = min(found, max(int(limit) - int(used), 0))
+    except (OSError, ValueError):
+        pass
+    return found
+
+
+def size_text(n: float) -> str:
+    """``n`` bytes in words: ``'3.2 GB'``."""
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if abs(n) < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    raise AssertionError  # unreachable
+
+
+def trajectory_bytes(scenario, samples: int | None = None, loops: int = 1) -> int:
+    """Bytes of ``loops`` recorded trajectories of ``scenario`` (:class:`~jaxftc.Trajectory`:
+    two per-state arrays and 11 scalars per sample) of ``samples`` samples each (default every
+    sample, ``scenario.n_steps``), and of the loop's per-sample inputs (time and sample index)."""
+    n = scenario.n_steps if samples is None else samples
+    itemsize = 8 if scenario.simulation.dtype == "float64" else 4
+    per_sample = (2 * scenario.plant_model.n_states + 11) * itemsize
+    return loops * n * per_sample + scenario.n_steps * (itemsize + 4)
+
+
+def batch_bytes(scenario, loops: int) -> int:
+    """Working memory of ``loops`` unrecorded loops of ``scenario`` run together (``vmap``):
+    each loop's state and its step's temporaries (XLA:CPU's ``memory_analysis``: about 260 bytes
+    per loop in float64; counted as 64 values), and the per-sample inputs."""
+    itemsize = 8 if scenario.simulation.dtype == "float64" else 4
+    return loops * 64 * itemsize + scenario.n_steps * (itemsize + 4)
+
+
+def check_memory(needed: float, what: str, lower: str, available: int | None = None) -> None:
+    """Refuse a run whose estimated memory ``needed`` (bytes) exceeds the available memory.
+
+    Args:
+        needed: the estimate, bytes.
+        what: what needs it (``"the recorded trajectory (4e+10 samples)"``).
+        lower: what lowers it, in words (``"lower simulation.duration"``).
+        available: bytes (default :func:`available_memory`; unknown: no check).
+
+    Raises:
+        ScenarioError: one line with the estimate, the available memory and ``lower``.
+    """
+    available = available_memory() if available is None else available
+    if math.isfinite(needed) and (available is None or needed <= available):
+        return
+    have = "any memory" if available is None else f"the {size_text(available)} available"
+    raise ScenarioError(
+        f"{what} would need about {size_text(needed)} of memory, more than {have}; {lower}"
+    )
 
 
 def enable_dtype(dtype: str) -> None:
@@ -145,7 +306,8 @@ def tool_sections() -> tuple[str, ...]:
 
 def run(func, args) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
-    decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2."""
+    decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
+    Ctrl-C into one line and exit code 130."""
     from .nlga import DesignError
 
     try:

@@ -77,26 +77,51 @@ def describe(meta) -> str:
         return "one of " + ", ".join(meta["choices"])
     parts = []
     if meta["low"] is not None:
-        parts.append(("> " if meta["low_open"] else ">= ") + f"{meta['low']:g}")
+        parts.append(("> " if meta["low_open"] else ">= ") + _bound(meta["low"]))
     if meta["high"] is not None:
-        parts.append(f"<= {meta['high']:g}")
+        parts.append(f"<= {_bound(meta['high'])}")
     rule = " and ".join(parts) if parts else "finite"
     if meta["allow_inf"]:
         rule += " (inf allowed)"
     return rule
 
 
+def _show(value) -> str:
+    """``repr(value)`` for messages: an integer of over 30 digits shortened, ``12...(401
+    digits)``, any other text cut at 200 characters."""
+    text = repr(value)
+    if isinstance(value, int) and len(text) > 30:
+        return f"{text[:12]}...({len(text.lstrip('-'))} digits)"
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
+def _bound(v) -> str:
+    return str(v) if isinstance(v, int) else f"{v:g}"
+
+
+INT64 = (-(2**63), 2**63 - 1)
+"""The range of every integer field (what JAX and NumPy can hold: seeds, counts)."""
+
+
 def number(path: str, value: Any, meta, integer: bool = False):
-    """A number checked against ``meta``'s bounds (an int when ``integer``)."""
+    """A number checked against ``meta``'s bounds (an int when ``integer``, within
+    :data:`INT64`)."""
     what = "an integer" if integer else "a number"
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{path} = {value!r}: must be {what} ({describe(meta)})")
+        raise ScenarioError(f"{path} = {_show(value)}: must be {what} ({describe(meta)})")
+    given = _show(value)
     if integer:
         if isinstance(value, float):
             if not value.is_integer():
-                raise ScenarioError(f"{path} = {value!r}: must be an integer ({describe(meta)})")
+                raise ScenarioError(f"{path} = {given}: must be an integer ({describe(meta)})")
             value = int(value)
+        if not INT64[0] <= value <= INT64[1]:
+            raise ScenarioError(
+                f"{path} = {given}: must be a 64-bit integer ({describe(meta)}, <= {INT64[1]})"
+            )
     else:
+        if isinstance(value, int) and abs(value) >= 2**1024:  # float(value) would overflow
+            raise ScenarioError(f"{path} = {given}: must be finite ({describe(meta)})")
         value = float(value)
         if math.isnan(value) or (math.isinf(value) and not meta["allow_inf"]):
             raise ScenarioError(f"{path} = {value!r}: must be finite ({describe(meta)})")

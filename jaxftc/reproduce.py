@@ -240,15 +240,34 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
 
 
 def main(args) -> int:
-    from .commandline import enable_dtype, load_scenario_args, tool_sections
+    from .commandline import (
+        batch_bytes,
+        check_memory,
+        enable_dtype,
+        load_scenario_args,
+        output_directory,
+        tool_sections,
+        trajectory_bytes,
+    )
 
     scenario, _ = load_scenario_args(args, tool_sections())
     if args.seeds < 2:
         from .scenario import ScenarioError
 
         raise ScenarioError(f"--seeds = {args.seeds}: must be >= 2")
+    recorded = trajectory_bytes(scenario, loops=len(KINDS))
+    check_memory(
+        recorded,
+        f"the {len(KINDS)} recorded trajectories ({scenario.n_steps:.3g} samples each)",
+        "lower simulation.duration or raise simulation.sample_time",
+    )
+    check_memory(
+        recorded + batch_bytes(scenario, args.seeds * len(KINDS)),
+        f"the recorded trajectories and the sweep of {args.seeds} seeds",
+        "lower --seeds",
+    )
+    out = output_directory(args.out, "--out")
     enable_dtype(scenario.simulation.dtype)
-    out = Path(args.out)
     run(
         scenario,
         out,

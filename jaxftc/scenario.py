@@ -1,6 +1,6 @@
 """The scenario: one typed, frozen, validated configuration (TOML + ``section.key=value``).
 
-Defaults are the paper's, with MODEL.md's choices where the paper is silent. Validation happens
+Defaults are the paper's, with docs/model.md's choices where the paper is silent. Validation happens
 here, at the boundary, before anything is compiled: every bad value raises :class:`ScenarioError`
 with one line naming the field, the value and what is allowed.
 """
@@ -27,6 +27,7 @@ from .fields import spec as _spec
 
 LUGRE_MAX_SPEED = 0.5  # m/s: sliding speed up to which the LuGre integration must be stable
 DEFAULT_PLANT = "cart_pole"
+MAX_STEPS = 2**32  # samples of a run: the per-sample noise keys are uint32 sample numbers
 
 __all__ = ["DEFAULT_PLANT", "Scenario", "ScenarioError", "default", "load", "spec"]
 
@@ -355,7 +356,7 @@ def _split_key(dotted: str) -> tuple[str, str]:
 def parse_override(text: str) -> tuple[str, Any]:
     """``'section.key=value'`` -> ``('section.key', value)``; the value is read as TOML, and
     as a bare string when it is not valid TOML (so ``friction.model=lugre`` works). A tool's
-    section may have deeper keys (``montecarlo.plant.cart_mass=...``)."""
+    section may have deeper keys (``montecarlo.plant.mass=...``)."""
     if "=" not in text:
         raise ScenarioError(f"override {text!r} must look like section.key=value")
     key, raw = text.split("=", 1)
@@ -395,6 +396,13 @@ def _check_consistency(s: Scenario) -> None:
             f"= {sim.duration!r}"
         )
     ratio = sim.duration / sim.sample_time
+    if not ratio < MAX_STEPS:
+        raise ScenarioError(
+            f"simulation.duration = {sim.duration!r}: {ratio:.4g} samples of sample_time = "
+            f"{sim.sample_time!r}, more than a run can have ({MAX_STEPS - 1}: the per-sample "
+            "noise is indexed by a 32-bit sample number); lower the duration or raise the "
+            "sample time"
+        )
     if abs(ratio - round(ratio)) > 1e-6 * ratio:
         raise ScenarioError(
             f"simulation.duration = {sim.duration!r}: must be a whole number of sample times "
@@ -452,6 +460,12 @@ def load(
             data = tomllib.loads(p.read_text())
         except FileNotFoundError:
             raise ScenarioError(f"--config {str(p)!r}: file not found") from None
+        except IsADirectoryError:
+            raise ScenarioError(f"--config {str(p)!r}: is a directory, not a file") from None
+        except OSError as e:
+            raise ScenarioError(f"--config {str(p)!r}: cannot be read ({e.strerror})") from None
+        except UnicodeDecodeError:
+            raise ScenarioError(f"--config {str(p)!r}: not a UTF-8 text file") from None
         except tomllib.TOMLDecodeError as e:
             raise ScenarioError(f"--config {str(p)!r}: not valid TOML ({e})") from None
     extra_names = tuple(extra_sections)

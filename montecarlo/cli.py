@@ -26,6 +26,7 @@ from jaxftc.commandline import (
     add_scenario_options,
     enable_dtype,
     load_scenario_args,
+    output_directory,
 )
 from jaxftc.commandline import run as run_cli
 
@@ -88,9 +89,12 @@ def resolve(args) -> tuple[_config.MonteCarloConfig, str, bool]:
         from pathlib import Path
 
         stored = Path(args.resume) / "config.toml"
-        if not stored.exists():
+        if not stored.is_file():
             raise ScenarioError(f"--resume {args.resume!r}: no Monte Carlo there (no config.toml)")
-        return _config.from_toml_file(stored), args.resume, True
+        try:
+            return _config.from_toml_file(stored), args.resume, True
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # TOMLDecodeError is a ValueError
+            raise ScenarioError(f"--resume {args.resume!r}: unreadable config.toml ({e})") from None
     scenario, extras = load_scenario_args(args, extra_sections=("montecarlo",))
     cfg = _config.from_tables(
         scenario,
@@ -190,6 +194,11 @@ def _start_local_processes(args) -> list[subprocess.Popen]:
 def command(args) -> int:
     cfg, directory, resume = resolve(args)
     check_local_processes(args)
+    from .runner import check_resources
+
+    check_resources(cfg, args.local_processes or 1)
+    if not args.process_id:  # process 0 writes the outputs
+        output_directory(directory, "--resume" if resume else "--out")
     enable_dtype(cfg.dtype)
     children = _start_local_processes(args) if (args.local_processes or 1) > 1 else []
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -14,7 +15,61 @@ from jaxftc.provenance import record, write_json
 
 from . import report, store
 from .config import MonteCarloConfig
-from .engine import Engine, envelope
+from .engine import COMPENSATORS, ENVELOPE_KINDS, METRICS, Engine, envelope
+
+MAX_RUNS = 2**32
+"""Runs of one Monte Carlo: run indices are 32-bit (``fold_in(root_key, i)``, uint32)."""
+
+
+def envelope_every(n_steps: int, samples: int) -> int:
+    """The envelope's decimation: the largest divisor of ``n_steps`` up to
+    ``n_steps // samples`` (as :func:`montecarlo.engine.envelope`)."""
+    top = max(n_steps // samples, 1)
+    best = 1
+    for i in range(1, math.isqrt(n_steps) + 1):  # divisors in pairs: O(sqrt(n)), not O(n)
+        if n_steps % i == 0:
+            best = max(best, *(d for d in (i, n_steps // i) if d <= top), 1)
+    return best
+
+
+def check_resources(cfg: MonteCarloConfig, n_devices: int = 1) -> None:
+    """Refuse, before anything is compiled, a Monte Carlo that cannot fit in memory.
+
+    Estimates, in the order they are held: every run's results (draws, metrics, statuses;
+    kept per chunk and concatenated), one chunk's working memory (``chunk_size`` runs of every
+    compensator, unrecorded), and the envelope's recorded runs (decimated trajectories).
+
+    Raises:
+        ScenarioError: one line saying how much is needed and which option lowers it.
+    """
+    from jaxftc import ScenarioError
+    from jaxftc.commandline import batch_bytes, check_memory, trajectory_bytes
+
+    s, n = cfg.scenario, cfg.runs
+    chunk = -(-cfg.chunk_size // n_devices) * n_devices
+    per_run = 8 * (1 + len(cfg.distribution.to_dict()) + (len(METRICS) + 1) * len(COMPENSATORS))
+    results = 3 * n * per_run  # chunks, their concatenation, the CSV's columns
+    check_memory(results, f"the results of {n} runs", "lower --runs (montecarlo.runs)")
+    working = results + batch_bytes(s, chunk * len(COMPENSATORS))
+    check_memory(
+        working,
+        f"a chunk of {chunk} runs of {s.n_steps:.3g} samples",
+        "lower --chunk-size or montecarlo.duration",
+    )
+    runs = min(cfg.envelope_runs, n)
+    if runs:
+        kept = -(-s.n_steps // envelope_every(s.n_steps, cfg.envelope_samples))
+        loops = runs * len(ENVELOPE_KINDS)
+        check_memory(
+            results + trajectory_bytes(s, samples=kept, loops=loops) + batch_bytes(s, loops),
+            f"the envelope ({runs} runs recorded at {kept} samples)",
+            "lower montecarlo.envelope_runs or montecarlo.envelope_samples",
+        )
+    if n + chunk > MAX_RUNS:
+        raise ScenarioError(
+            f"montecarlo.runs = {n} with chunk_size = {chunk}: more run indices than a Monte "
+            f"Carlo has ({MAX_RUNS}: they are 32-bit); lower --runs or --chunk-size"
+        )
 
 
 def run(

@@ -34,10 +34,12 @@ def claim(directory: Path, cfg: _config.MonteCarloConfig, resume: bool) -> None:
     directory = Path(directory)
     stored = directory / "config.toml"
     flag = "--resume" if resume else "--out"
+    if directory.exists() and not directory.is_dir():
+        raise ScenarioError(f"{flag} {str(directory)!r}: is an existing file, not a directory")
     if stored.exists():
         try:
             previous = _config.from_toml_file(stored)
-        except (ScenarioError, ValueError) as e:
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # ScenarioError is a ValueError
             raise ScenarioError(
                 f"{flag} {str(directory)!r}: unreadable config.toml ({e})"
             ) from None

@@ -14,14 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 from jaxftc import provenance
 from jaxftc.commandline import (
     ArgumentParser,
     add_scenario_options,
+    check_memory,
     enable_dtype,
     load_scenario_args,
+    output_directory,
     run,
 )
 from jaxftc.scenario import ScenarioError
@@ -127,6 +128,19 @@ def _option_table(args) -> dict:
     return table
 
 
+GRADIENT_VALUES_PER_SAMPLE = {True: 20, False: 200}
+"""Values the backward pass keeps per run and sample, with and without rematerialisation
+(``benchmarks/tuning_memory.py``: XLA temporaries of 164 MiB and 1956 MiB at 64 runs of 20000
+float64 samples, i.e. about 17 and 200)."""
+
+
+def gradient_bytes(scenario, config) -> int:
+    """Estimated memory of one gradient of the training objective (bytes)."""
+    itemsize = 8 if scenario.simulation.dtype == "float64" else 4
+    per_sample = GRADIENT_VALUES_PER_SAMPLE[bool(config.remat)] * itemsize
+    return config.batch * scenario.n_steps * per_sample
+
+
 def cmd_tune(args) -> int:
     """Validate everything, then tune; returns the exit code."""
     from .config import TuningConfig
@@ -146,7 +160,14 @@ def cmd_tune(args) -> int:
     run_scenario, dist = scenario, None
     if config.distribution:
         run_scenario, dist = monte_carlo_setting(scenario, extras.get("montecarlo"))
-    out = Path(args.out)
+    check_memory(
+        gradient_bytes(run_scenario, config),
+        f"the gradient through {config.batch} training runs of {run_scenario.n_steps:.3g} samples",
+        "lower --batch or the horizon ("
+        + ("montecarlo.duration" if config.distribution else "simulation.duration")
+        + ")",
+    )
+    out = output_directory(args.out, "--out")
     record = provenance.record(run_scenario, seed=config.seed)
     try:
         report = tune(
