@@ -23,6 +23,7 @@ from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
+from .fields import printable
 from .scenario import ScenarioError
 
 EXIT_USAGE = 2
@@ -313,7 +314,7 @@ def run(func, args) -> int:
     try:
         return func(args)
     except (ScenarioError, DesignError) as e:
-        print(f"jaxftc: error: {e}", file=sys.stderr)
+        print(f"jaxftc: error: {printable(e)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("jaxftc: interrupted", file=sys.stderr)

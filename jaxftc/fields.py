@@ -86,6 +86,12 @@ def describe(meta) -> str:
     return rule
 
 
+def printable(text) -> str:
+    """``str(text)`` with its control characters escaped as in a ``repr`` (a message stays
+    one line whatever the keys it names)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+
+
 def _show(value) -> str:
     """``repr(value)`` for messages: an integer of over 30 digits shortened, ``12...(401
     digits)``, any other text cut at 200 characters."""
@@ -180,7 +186,8 @@ def section_from(default_section, name: str, values: Mapping[str, Any], n_states
     for key, value in values.items():
         if key not in fields:
             raise ScenarioError(
-                f"unknown key '{name}.{key}' (allowed in [{name}]: {', '.join(fields)})"
+                f"unknown key '{printable(f'{name}.{key}')}' (allowed in [{name}]: "
+                f"{', '.join(fields)})"
             )
         updates[key] = coerce(f"{name}.{key}", value, fields[key].metadata, n_states)
     return dataclasses.replace(default_section, **updates)

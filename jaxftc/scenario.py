@@ -20,7 +20,7 @@ from . import compensators as _compensators
 from . import friction as _friction
 from . import plants as _plants
 from . import reference as _reference
-from .fields import STATES, ScenarioError, section_from, spec
+from .fields import STATES, ScenarioError, printable, section_from, spec
 from .fields import nonnegative as _nonneg
 from .fields import positive as _pos
 from .fields import spec as _spec
@@ -243,7 +243,9 @@ class Scenario:
         n = plant.n_states
         for name, values in data.items():
             if name not in sections:
-                raise ScenarioError(f"unknown section [{name}] (allowed: {', '.join(sections)})")
+                raise ScenarioError(
+                    f"unknown section [{printable(name)}] (allowed: {', '.join(sections)})"
+                )
             sections[name] = section_from(sections[name], name, values, n)
         scenario = cls(**sections)
         _check_consistency(scenario)
