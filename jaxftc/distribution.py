@@ -11,6 +11,8 @@ Parameters are named by what they perturb (:func:`parameters` lists a plant's):
 name                    reference value (``relative``)      perturbs
 ======================  ==================================  =====================================
 ``plant.<key>``         the nominal model's ``<key>``       the simulated plant's ``<key>``
+``nominal.<key>``       the nominal model's ``<key>``       the model of the filter and of the
+                                                            LQR design (gain redesigned per run)
 ``friction_scale``      1 (a common factor)                 plant ``Fc``, ``Fs``, ``Fv`` together
 ``friction.<key>``      the scenario's value                the plant's friction (``coulomb``,
                                                             ``static``, ``viscous``,
@@ -48,8 +50,9 @@ or ``false`` (the draw is the value itself, in SI units); the default is the par
 default mode. A distribution whose support leaves the physical range of its parameter (a
 negative mass, a negative std) is refused.
 
-Mismatch is plant-only: the controller gain, the filter and ``params.nominal`` keep the nominal
-model. Friction ageing changes the plant's friction only: ``params.model_compensator`` keeps the
+Mismatch is plant-only unless ``nominal.*`` entries are drawn: then the filter and the LQR gain
+(redesigned in JAX for each run, :meth:`~jaxftc.ClosedLoop.redesign`) use the drawn model.
+Friction ageing changes the plant's friction only: ``params.model_compensator`` keeps the
 coefficients it was built with (a stale model, as in practice). Each plant has a default
 distribution (:meth:`jaxftc.plants.Plant.default_distribution`, listed in the README); every
 other parameter keeps the scenario's value.
@@ -85,7 +88,7 @@ _FAMILY_KEYS = {
     "scenario": (),
 }
 
-NAMESPACES = ("plant", "friction", "initial")
+NAMESPACES = ("plant", "nominal", "friction", "initial")
 """Prefixes of parameter names, also accepted as sub-tables (``[montecarlo.plant]``)."""
 
 FRICTION_SCALED = ("friction.coulomb", "friction.static", "friction.viscous")
@@ -122,6 +125,12 @@ def parameters(plant: str | _plants.Plant = DEFAULT_PLANT) -> dict[str, Paramete
     for q in plant.parameters:
         support = "nonnegative" if q.nonnegative else "positive"
         out[f"plant.{q.name}"] = ParameterInfo(f"plant {q.doc}", q.unit, support, _BOTH, True)
+    nominal = {}
+    for q in plant.parameters:
+        support = "nonnegative" if q.nonnegative else "positive"
+        nominal[f"nominal.{q.name}"] = ParameterInfo(
+            f"nominal model {q.doc} (filter and LQR design)", q.unit, support, _BOTH, True
+        )
     out["friction_scale"] = ParameterInfo(
         "common factor on the plant's Fc, Fs, Fv", "1", "nonnegative", ("relative",), True
     )
@@ -134,8 +143,11 @@ def parameters(plant: str | _plants.Plant = DEFAULT_PLANT) -> dict[str, Paramete
         out[f"initial.{st.name}"] = ParameterInfo(
             f"initial {st.name}", st.unit, "real", ("absolute",), False
         )
-    first = [k for k in plant.default_distribution() if k in out]
-    return {k: out[k] for k in first + [k for k in out if k not in first]}
+    # nominal.* last: adding them kept every earlier parameter's draw key.
+    first = [k for k in plant.default_distribution() if k in out or k in nominal]
+    rest = [k for k in out if k not in first] + [k for k in nominal if k not in first]
+    every = {**out, **nominal}
+    return {k: every[k] for k in first + rest}
 
 
 @dataclass(frozen=True)
@@ -448,14 +460,24 @@ def sample(dist: Distribution, loop: ClosedLoop, key: Array) -> tuple[ClosedLoop
     for j, state in enumerate(loop.config.plant.state_names):
         if f"initial.{state}" in draws:
             initial_state = initial_state.at[j].set(draws[f"initial.{state}"])
+    nominal = p.nominal._replace(
+        **{
+            name: value(f"nominal.{name}", getattr(p.nominal, name))
+            for name in p.nominal._fields
+            if f"nominal.{name}" in draws
+        }
+    )
     new = loop.replace(
         plant=plant_params,
+        nominal=nominal,
         friction=friction,
         friction_offset=value("friction.offset", p.friction_offset),
         noise_std=noise_std,
         disturbance_std=value("disturbance_std", p.disturbance_std),
         initial_state=initial_state,
     )
+    if any(name.startswith("nominal.") for name in draws):
+        new = new.redesign()  # the controller designed on the drawn model, as the filter
     return new, draws
 
 

@@ -1,8 +1,15 @@
 """LQR state feedback on a plant's linearisation (paper Sec. 4).
 
 ``A, B`` come from ``jax.jacfwd`` of the plant's frictionless, undisturbed vector field at its
-equilibrium (:meth:`jaxftc.plants.Plant.equilibrium`); the gain from ``control.lqr``. The control
-law is ``u = -K (x_meas - x_ref)``.
+equilibrium (:meth:`jaxftc.plants.Plant.equilibrium`). Two ways to the gain:
+
+- :func:`gain`: ``control.lqr`` in float64 on NumPy arrays, what :func:`jaxftc.build` uses (a
+  constant of the built loop);
+- :func:`design`: the same gain inside JAX (:mod:`jaxftc.care`), a differentiable function of
+  the nominal parameters, ``Q`` and ``R`` (``jit``/``vmap``/``grad``), what
+  :meth:`jaxftc.ClosedLoop.redesign` uses to co-design the controller with the filter.
+
+The control law is ``u = -K (x_meas - x_ref)``.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import care
 from .plants import Plant
 
 
@@ -58,3 +66,61 @@ def gain(plant: Plant, params, state_weight, input_weight):
     q = np.diag(q) if q.ndim == 1 else q
     k, _, poles = control.lqr(a, b, q, np.atleast_2d(np.asarray(input_weight, np.float64)))
     return np.asarray(k, np.float64).reshape(plant.n_states), np.asarray(poles)
+
+
+def jacobians(plant: Plant, params):
+    """``(A, B)`` of :func:`linearize` as JAX arrays, traceable in ``params`` (a
+    :attr:`Plant.Params` of arrays, possibly traced), shapes ``(n, n)`` and ``(n, 1)``."""
+    n = plant.n_states
+    dtype = jnp.result_type(*params)
+    x0, u0 = plant.equilibrium(params)
+    x0 = jnp.asarray(x0, dtype)
+    u0 = jnp.asarray(u0, dtype)
+
+    def f(x, u):
+        return jnp.stack(
+            plant.vector_field(tuple(x[j] for j in range(n)), u, 0.0 * u, 0.0 * u, params)
+        )
+
+    a = jax.jacfwd(f, argnums=0)(x0, u0)
+    b = jax.jacfwd(f, argnums=1)(x0, u0)
+    return a, b.reshape(n, 1)
+
+
+def design(plant: Plant, params, state_weight, input_weight):
+    """The LQR gain as a differentiable JAX function of the nominal model and the weights.
+
+    Args:
+        plant: the plant.
+        params: nominal :attr:`Plant.Params` (arrays; may be traced).
+        state_weight: ``Q``, an ``(n,)`` diagonal or an ``(n, n)`` matrix.
+        input_weight: ``R`` (scalar).
+
+    Returns:
+        ``K``, shape ``(n,)``: equal to :func:`gain`'s to about 1e-13 relative in float64;
+        derivatives by implicit differentiation of the Riccati equation (:mod:`jaxftc.care`).
+    """
+    a, b = jacobians(plant, params)
+    q = jnp.asarray(state_weight, a.dtype)
+    q = jnp.diag(q) if q.ndim == 1 else q
+    r = jnp.reshape(jnp.asarray(input_weight, a.dtype), (1, 1))
+    return care.lqr_gain(a, b, q, r)[0]
+
+
+def check(plant: Plant, params, state_weight, input_weight) -> None:
+    """Refuse weights or a model without a stabilising LQR solution, before any compile.
+
+    Raises:
+        ValueError: one line naming ``controller.state_weight`` / ``controller.input_weight``
+            or the nominal plant (see :func:`jaxftc.care.check_problem`).
+    """
+    a, b = linearize(plant, params)
+    q = np.asarray(state_weight, np.float64)
+    q = np.diag(q) if q.ndim == 1 else q
+    names = {
+        "Q": "controller.state_weight",
+        "R": "controller.input_weight",
+        "A": f"the nominal {plant.name}'s A",
+        "B": "B",
+    }
+    care.check_problem(a, b, q, np.atleast_2d(np.asarray(input_weight, np.float64)), names)

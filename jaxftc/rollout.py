@@ -45,6 +45,8 @@ class LoopParams(NamedTuple):
     friction_offset: Array  # constant offset force added to the plant's friction, N
     filter: af.FilterParams
     gain: Array  # state feedback K, (n,)
+    state_weight: Array  # LQR Q diagonal, (n,) (ClosedLoop.redesign)
+    input_weight: Array  # LQR R (ClosedLoop.redesign)
     max_input: Array  # saturation of the applied u (LoopConfig.saturated)
     model_compensator: compensators.ModelCompensatorParams
     compensator: Array  # one-hot over compensators.KINDS
@@ -69,6 +71,8 @@ class LoopConfig:
     n_steps: int
     substeps: int
     feedforward: bool = False
+    lqr: bool = True
+    """Whether the gain is the LQR design of the nominal model (else ``controller.gain``)."""
     saturated: bool = False
     """Whether ``u`` is clipped to ``max_input`` (a finite ``controller.max_input`` at build)."""
     friction_offset: bool = False
@@ -116,6 +120,18 @@ class ClosedLoop:
 
     def with_config(self, **changes) -> ClosedLoop:
         return ClosedLoop(dataclasses.replace(self.config, **changes), self.params)
+
+    def redesign(self) -> ClosedLoop:
+        """Copy with the LQR gain recomputed from the loop's own nominal model,
+        ``state_weight`` and ``input_weight`` leaves, inside JAX (:func:`jaxftc.lqr.design`):
+        differentiable, ``vmap``-able, usable under ``jit``. :func:`build` computes the same
+        gain once with ``control.lqr``; call this after changing those leaves. A loop with an
+        explicit ``controller.gain`` is returned unchanged."""
+        if not self.config.lqr:
+            return self
+        p = self.params
+        k = lqr.design(self.config.plant, p.nominal, p.state_weight, p.input_weight)
+        return self.replace(gain=k.astype(p.gain.dtype))
 
 
 class Trajectory(NamedTuple):
@@ -172,6 +188,10 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
     names = model.parameter_names
     nominal64 = tuple(float(getattr(s.nominal, k)) for k in names)
     if s.controller.gain is None:
+        try:
+            lqr.check(model, nominal64, s.controller.state_weight, s.controller.input_weight)
+        except ValueError as e:
+            raise ScenarioError(f"LQR design: {e}") from None
         k, _ = lqr.gain(model, nominal64, s.controller.state_weight, s.controller.input_weight)
     else:
         k = np.asarray(s.controller.gain, np.float64)
@@ -203,6 +223,8 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
             a(s.filter.max_covariance),
         ),
         gain=a(k),
+        state_weight=a(s.controller.state_weight),
+        input_weight=a(s.controller.input_weight),
         max_input=a(s.controller.max_input),
         model_compensator=compensators.ModelCompensatorParams(
             coulomb=follow(cp.model_coulomb, fr.coulomb),
@@ -231,6 +253,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         s.n_steps,
         s.simulation.substeps,
         feedforward=s.reference.feedforward,
+        lqr=s.controller.gain is None,
         saturated=math.isfinite(s.controller.max_input),
         friction_offset=fr.offset != 0 or cp.model_offset not in (None, 0.0),
         limited_states=tuple(j for j, v in enumerate(s.simulation.state_limit) if math.isfinite(v)),

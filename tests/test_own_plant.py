@@ -61,7 +61,7 @@ class Incline(Plant):
         return (r, r_dot)
 
     def equilibrium(self, p):
-        return np.zeros(2), float(p.mass * p.slope)
+        return np.zeros(2), p.mass * p.slope  # traceable: ClosedLoop.redesign differentiates it
 
     def scenario_defaults(self):
         return {

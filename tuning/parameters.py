@@ -13,9 +13,13 @@ value to "follow" a filter or plant value (``compensator.model_bandwidth`` unset
 ``filter.bandwidth``, ``model_coulomb``/``model_viscous`` unset follow the plant's friction),
 the tuned value is written there too, exactly as ``build`` would.
 
-Not tunable, and refused with the reason: ``nominal.*`` and ``controller.*`` (they set the LQR
-gain, which ``control.lqr`` computes outside JAX, so no gradient exists), ``friction.smoothing``
-(the surrogate itself: set ``tuning.smoothing``), and anything that is not a positive float.
+The controller is tunable too, co-designed with the filter: ``controller.input_weight`` (``R``),
+``controller.state_weight`` (all of ``Q``'s diagonal, one log-parameter per entry) or one entry
+``controller.state_weight[j]``, and the nominal model ``nominal.<key>``; the LQR gain then follows
+them inside JAX (:meth:`jaxftc.ClosedLoop.redesign`, implicit differentiation of the Riccati
+equation). Refused, with the reason: ``controller.*`` when the scenario gives an explicit
+``controller.gain`` (no LQR to redesign), ``friction.smoothing`` (the surrogate itself: set
+``tuning.smoothing``), and anything that is not a positive float.
 """
 
 from __future__ import annotations
@@ -70,16 +74,39 @@ writes (:func:`tunable` adds ``plant.<key>``)."""
 
 
 def tunable(scenario: Scenario | None = None) -> dict:
-    """:data:`TUNABLE` plus ``plant.<key>`` for every parameter of ``scenario``'s plant."""
-    if scenario is None:
-        return dict(TUNABLE)
-    keys = scenario.plant_model.parameter_names
-    return {**TUNABLE, **{f"plant.{k}": (((("plant", k),), ())) for k in keys}}
+    """:data:`TUNABLE` plus, for ``scenario``'s plant (default the cart-pole), ``plant.<key>``
+    and ``nominal.<key>`` for every parameter, ``controller.input_weight`` and
+    ``controller.state_weight[j]`` for every state. A target ``(field, None)`` is a leaf of
+    :class:`~jaxftc.LoopParams` itself, ``(field, j)`` entry ``j`` of an array leaf."""
+    scenario = scenario or Scenario()
+    plant = scenario.plant_model
+    out = dict(TUNABLE)
+    for k in plant.parameter_names:
+        out[f"plant.{k}"] = ((("plant", k),), ())
+        out[f"nominal.{k}"] = ((("nominal", k),), ())
+    out["controller.input_weight"] = ((("input_weight", None),), ())
+    for j in range(plant.n_states):
+        out[f"controller.state_weight[{j}]"] = ((("state_weight", j),), ())
+    return out
+
+
+REDESIGN = ("nominal", "state_weight", "input_weight")
+"""LoopParams fields after whose change the LQR gain is recomputed."""
+
+
+def expand(names: Sequence[str], scenario: Scenario | None = None) -> list[str]:
+    """``controller.state_weight`` -> one name per entry ``controller.state_weight[j]``."""
+    n = (scenario or Scenario()).plant_model.n_states
+    out = []
+    for name in names:
+        if isinstance(name, str) and name.strip() == "controller.state_weight":
+            out += [f"controller.state_weight[{j}]" for j in range(n)]
+        else:
+            out.append(name)
+    return out
 
 
 _REFUSED = {
-    "nominal": "sets the LQR gain, computed by control.lqr outside JAX (no gradient)",
-    "controller": "sets the LQR gain, computed by control.lqr outside JAX (no gradient)",
     "friction.smoothing": "is the friction surrogate itself; set tuning.smoothing instead",
 }
 
@@ -100,8 +127,14 @@ def canonical(name: str, field: str = "tuning.params", scenario: Scenario | None
     if not isinstance(name, str):
         raise ScenarioError(f"{field}: parameter names must be strings, got {name!r}")
     name = ALIASES.get(name.strip(), name.strip())
-    allowed_names = tunable(scenario or Scenario())
+    scenario = scenario or Scenario()
+    allowed_names = tunable(scenario)
     if name in allowed_names:
+        if name.startswith("controller.") and scenario.controller.gain is not None:
+            raise ScenarioError(
+                f"{field}: parameter {name!r} cannot be tuned: controller.gain is set (an "
+                "explicit gain, no LQR design to redesign)"
+            )
         return name
     section = name.split(".", 1)[0]
     reason = _REFUSED.get(name) or _REFUSED.get(section)
@@ -114,6 +147,9 @@ def canonical(name: str, field: str = "tuning.params", scenario: Scenario | None
 def scenario_value(scenario: Scenario, name: str) -> float:
     """The value of tunable ``name`` in ``scenario``, resolving "follow" defaults as build does."""
     section, key = name.split(".")
+    if key.endswith("]"):  # controller.state_weight[j]
+        key, j = key[:-1].split("[")
+        return float(getattr(getattr(scenario, section), key)[int(j)])
     value = getattr(getattr(scenario, section), key)
     if value is None:  # compensator.model_*: follows the filter or the plant friction
         follows = {
@@ -192,9 +228,35 @@ class ParameterSet:
         for i, p in enumerate(self.parameters):
             for field, sub in p.targets:
                 group = changes.get(field, getattr(params, field))
-                leaf = getattr(group, sub)
-                changes[field] = group._replace(**{sub: jnp.asarray(values[i], leaf.dtype)})
-        return loop.replace(**changes)
+                if sub is None:  # a leaf of LoopParams itself
+                    changes[field] = jnp.asarray(values[i], group.dtype)
+                elif isinstance(sub, int):  # entry of an array leaf
+                    changes[field] = group.at[sub].set(jnp.asarray(values[i], group.dtype))
+                else:
+                    leaf = getattr(group, sub)
+                    changes[field] = group._replace(**{sub: jnp.asarray(values[i], leaf.dtype)})
+        new = loop.replace(**changes)
+        return new.redesign() if self.redesigns else new
+
+    @property
+    def redesigns(self) -> bool:
+        """Whether a tuned parameter moves the LQR design (controller weights, nominal model)."""
+        return any(field in REDESIGN for p in self.parameters for field, _ in p.targets)
+
+    def scenario_overrides(self, scenario: Scenario, values) -> dict[str, object]:
+        """``{scenario field: value}`` for :meth:`jaxftc.Scenario.with_overrides`, with the
+        ``controller.state_weight[j]`` entries written into ``scenario``'s list."""
+        out: dict[str, object] = {}
+        for name, v in self.as_dict(values).items():
+            if name.endswith("]"):
+                base, j = name[:-1].split("[")
+                section, key = base.split(".")
+                current = out.get(base) or list(getattr(getattr(scenario, section), key))
+                current[int(j)] = v
+                out[base] = current
+            else:
+                out[name] = v
+        return out
 
     def as_dict(self, values) -> dict[str, float]:
         """``{name: float(value)}``."""
@@ -226,7 +288,7 @@ def resolve(
     """
     if isinstance(names, str) or not names:
         raise ScenarioError(f"tuning.params = {names!r}: must be a non-empty list of names")
-    canon = [canonical(n, scenario=scenario) for n in names]
+    canon = [canonical(n, scenario=scenario) for n in expand(names, scenario)]
     table = tunable(scenario)
     for n in canon:
         if canon.count(n) > 1:
@@ -285,10 +347,10 @@ def _check_bounds(field: str, pair) -> tuple[float, float]:
 def _check_not_drawn(name: str, distribution) -> None:
     if distribution is None:
         return
-    if name.startswith("plant.") and distribution[name].family != "scenario":
+    if name.startswith(("plant.", "nominal.")) and distribution[name].family != "scenario":
         raise ScenarioError(
             f"tuning.params: {name!r} is overwritten by the distribution "
-            f"(montecarlo.{name} is drawn around the nominal model); tuning it has no "
+            f"(montecarlo.{name} is drawn for every run); tuning it has no "
             f'effect (set montecarlo.{name} = {{family = "scenario"}} to tune it)'
         )
     if name in _DRAWN_IF_ABSOLUTE:

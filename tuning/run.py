@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxftc import Scenario, build
+from jaxftc import Scenario, ScenarioError, build
 from jaxftc.plants.base import stack
 from jaxftc.provenance import atomic_write_bytes, write_json
 
@@ -110,6 +110,13 @@ def tune(
     dist = distribution if config.distribution else None
     bounds = {n: (lo, hi) for n, lo, hi in config.bounds}
     params = resolve(scenario, config.params, bounds, config.bound_factor, dist)
+    controller = [n for n in params.names if n.startswith("controller.")]
+    if controller and dict(zip(TERMS, config.weights, strict=True))["control_effort"] == 0:
+        raise ScenarioError(
+            f"tuning.objective: tuning {', '.join(controller)} needs a control_effort weight "
+            "(e.g. --objective 'tracking=1,control_effort=1e-3'): without one the tuner wins by "
+            "raising the gains until u saturates"
+        )
     objective = obj.Objective(params, config.weights, dist, config.remat)
     smoothing = default_smoothing(scenario) if config.smoothing is None else config.smoothing
     train_loop = build(scenario.with_overrides({"friction.smoothing": smoothing}))
@@ -301,7 +308,7 @@ def tune(
 
 def tuned_toml(scenario: Scenario, params: ParameterSet, values) -> str:
     """The scenario with the tuned values, as TOML that ``jaxftc simulate --config`` reads."""
-    tuned = scenario.with_overrides(params.as_dict(values))
+    tuned = scenario.with_overrides(params.scenario_overrides(scenario, values))
     head = ["# Scenario tuned by `jaxftc tune` (see tuned.json next to this file):"]
     head += [f"#   {n} = {v!r}" for n, v in params.as_dict(values).items()]
     return "\n".join(head) + "\n\n" + tuned.to_toml()
