@@ -64,7 +64,6 @@ changing the distribution of one parameter does not change the draws of the othe
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -74,8 +73,12 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import plants as _plants
+from .fields import number
+from .fields import spec as _field
 from .rollout import ClosedLoop
 from .scenario import DEFAULT_PLANT, ScenarioError
+
+_FINITE = _field(None, float).metadata  # any finite number (the family checks the rest)
 
 FAMILIES = ("fixed", "uniform", "normal", "lognormal", "truncated", "scenario")
 
@@ -219,10 +222,7 @@ class ParameterDistribution:
         for key in allowed:
             if key not in spec:
                 raise ScenarioError(f"{field}.{key}: missing (family {family!r} needs it)")
-            v = spec[key]
-            if not _is_number(v) or not math.isfinite(v):
-                raise ScenarioError(f"{field}.{key} = {v!r}: must be a finite number")
-            numbers[key] = float(v)
+            numbers[key] = number(f"{field}.{key}", spec[key], _FINITE)
         dist = cls(family, relative, **numbers)
         dist._check(name, field, info.support)
         return dist

@@ -228,10 +228,10 @@ def test_the_mutated_tables_are_valid():
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow],
 )
-@given(mutated(MONTECARLO, weird(huge=False)))
+@given(mutated(MONTECARLO, weird()))
 def test_montecarlo_table_validates_or_raises_scenario_error(table):
-    """300 examples: ``montecarlo.config.from_tables(Scenario(), table)`` (integers too large
-    for a float: :func:`test_montecarlo_huge_integer`)."""
+    """300 examples: ``montecarlo.config.from_tables(Scenario(), table)``, huge integers
+    included (also :func:`test_huge_integer_in_a_tool_table`)."""
     try:
         from_tables(jaxftc.Scenario(), table)
     except ScenarioError:
@@ -248,10 +248,10 @@ TUNING = {
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
-@given(mutated(TUNING, weird(huge=False)))
+@given(mutated(TUNING, weird()))
 def test_tuning_table_validates_or_raises_scenario_error(table):
-    """300 examples: ``tuning.config.TuningConfig.from_table(table)`` (integers too large for a
-    float: :func:`test_huge_integer_in_a_tool_table`)."""
+    """300 examples: ``tuning.config.TuningConfig.from_table(table)``, huge integers included
+    (also :func:`test_huge_integer_in_a_tool_table`)."""
     try:
         TuningConfig.from_table(table)
     except ScenarioError:
@@ -261,12 +261,6 @@ def test_tuning_table_validates_or_raises_scenario_error(table):
 HUGE = 10**400  # a TOML integer: no limit on its size
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="math.isfinite/float of a huge int in jaxftc/distribution.py (ParameterDistribution."
-    "from_value) and tuning/config.py (_bounds, _objective): check them with jaxftc.fields.number",
-)
 @pytest.mark.parametrize(
     "check",
     [

@@ -222,7 +222,7 @@ BAD = [
     ),
     (
         {"friction.coulomb": {"family": "fixed", "value": "big"}},
-        r"friction\.coulomb\.value = 'big': must be a finite",
+        r"friction\.coulomb\.value = 'big': must be a number \(finite\)",
     ),
     ({"friction.coulomb": "big"}, r"friction\.coulomb = 'big': must be a number or a table"),
 ]

@@ -82,8 +82,8 @@ def test_aliases_defaults_and_bounds():
     "names, bounds, match",
     [
         (["filter.foo"], None, r"unknown parameter 'filter.foo' \(allowed: filter.forg"),
-        (["nominal.cart_mass"], None, "cannot be tuned: it sets the LQR gain"),
-        (["controller.input_weight"], None, "cannot be tuned: it sets the LQR gain"),
+        (["controller.gain"], None, r"unknown parameter 'controller.gain'"),
+        (["controller.state_weight[7]"], None, r"unknown parameter 'controller.state_weight\[7\]'"),
         (["friction.smoothing"], None, "set tuning.smoothing"),
         (["filter.max_covariance"], None, "must be finite and > 0"),
         (["filter.beta", "filter.forgetting_factor"], None, "appears twice"),

@@ -8,7 +8,6 @@ the option wins over ``--set``, which wins over the file. Bad values raise
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -162,6 +161,10 @@ def _is_number(x) -> bool:
 
 
 # The rules of the [tuning] table, checked by jaxftc's one field validator (jaxftc.fields).
+_FINITE = spec(None, float).metadata
+_WEIGHT = spec(None, float, low=0.0).metadata
+
+
 def _int(key: str, value, low: int) -> int:
     return number(f"tuning.{key}", value, spec(None, int, low=low).metadata, integer=True)
 
@@ -199,7 +202,8 @@ def _bounds(value) -> tuple[tuple[str, float, float], ...]:
         ok = isinstance(pair, (list, tuple)) and len(pair) == 2 and all(_is_number(x) for x in pair)
         if not ok:
             raise ScenarioError(f"tuning.bounds.{name} = {pair!r}: must be [low, high]")
-        out.append((str(name), float(pair[0]), float(pair[1])))
+        low, high = (number(f"tuning.bounds.{name}[{i}]", x, _FINITE) for i, x in enumerate(pair))
+        out.append((str(name), low, high))
     return tuple(out)
 
 
@@ -217,9 +221,7 @@ def _objective(value) -> tuple[tuple[str, float], ...]:
             raise ScenarioError(
                 f"tuning.objective: unknown term {term!r} (allowed: {', '.join(TERMS)})"
             )
-        if not _is_number(w) or not math.isfinite(w) or w < 0:
-            raise ScenarioError(f"tuning.objective.{term} = {w!r}: must be a finite weight >= 0")
-        out.append((term, float(w)))
+        out.append((term, number(f"tuning.objective.{term}", w, _WEIGHT)))
     if not any(w > 0 for _, w in out):
         raise ScenarioError(f"tuning.objective = {dict(value)!r}: at least one weight must be > 0")
     return tuple(out)
