@@ -163,26 +163,21 @@ def test_monte_carlo_over_the_nominal_model_redesigns_each_run():
     )
 
 
-def test_tuning_controller_weights_needs_an_effort_weight_and_then_runs(tmp_path):
+def test_tuning_controller_weights_prices_the_effort(tmp_path):
     tuning = pytest.importorskip("tuning")
     run_scenario, dist = tuning.monte_carlo_setting(jaxftc.Scenario(), {"duration": 1.0})
     names = ["controller.state_weight", "controller.input_weight", "filter.beta"]
-    config = tuning.TuningConfig.from_table(
-        {"params": names, "steps": 2, "batch": 2, "heldout_batch": 2, "grid": 0}
-    )
-    with pytest.raises(jaxftc.ScenarioError, match=r"needs a control_effort weight"):
-        tuning.tune(run_scenario, config, dist, log=None)
-    config = tuning.TuningConfig.from_table(
-        {
-            "params": names,
-            "steps": 2,
-            "batch": 2,
-            "heldout_batch": 2,
-            "grid": 0,
-            "objective": {"tracking": 1.0, "control_effort": 1e-3},
-        }
-    )
+    table = {"params": names, "steps": 2, "batch": 2, "heldout_batch": 2, "grid": 0}
+    table["objective"] = {"tracking": 1.0}
+    config = tuning.TuningConfig.from_table(table)
     result = tuning.tune(run_scenario, config, dist, out=tmp_path, log=None)
+    weights = result["objective"]["weights"]
+    # no effort term asked for: one is added, worth EFFORT_SHARE of the objective at the start
+    from tuning.run import EFFORT_SHARE
+
+    start = result["evaluation"]["training_smooth"]["initial"]
+    share = weights["control_effort"] * start["control_effort_rms"] ** 2
+    assert share == pytest.approx(EFFORT_SHARE / (1 + EFFORT_SHARE) * start["objective"], rel=1e-9)
     assert set(result["tuned"]) == {
         *(f"controller.state_weight[{j}]" for j in range(4)),
         "controller.input_weight",

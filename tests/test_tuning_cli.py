@@ -39,7 +39,6 @@ TINY = [
     [
         (["--params", "filter.foo"], "unknown parameter 'filter.foo'"),
         (["--params", "filter.beta,friction.smoothing"], "'friction.smoothing' cannot be tuned"),
-        (["--params", "filter.beta,controller.input_weight"], "needs a control_effort weight"),
         (["--learning-rate", "0"], "tuning.learning_rate = 0.0: must be > 0"),
         (["--learning-rate", "-0.5"], "tuning.learning_rate = -0.5"),
         (["--steps", "0"], "tuning.steps = 0: must be an integer >= 1"),

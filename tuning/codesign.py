@@ -7,9 +7,11 @@ For each plant, two ``jaxftc tune`` runs with the same objective, training distr
 seeds and step budget: filter only (``filter.forgetting_factor``, ``filter.bandwidth``) and joint
 (``controller.state_weight``, ``controller.input_weight`` and the two filter gains: the LQR gain
 follows ``Q``, ``R`` inside JAX). The objective is the tracking mean square plus the control
-effort weighted so that, at the paper's gains, the effort term is :data:`EFFORT_SHARE` of the
-tracking term (measured on the training batch): the tuner then pays for a stiffer controller
-and cannot win by raising the gains until ``u`` saturates. Writes each run's outputs under
+effort weighted as ``jaxftc tune`` does by default when a controller weight is tuned
+(:func:`tuning.run.effort_weight`: the effort term is :data:`~tuning.run.EFFORT_SHARE` of the
+tracking term at the paper's gains, on the training batch), given explicitly to both runs so
+that they optimise the same objective: the tuner then pays for a stiffer controller and cannot
+win by raising the gains until ``u`` saturates. Writes each run's outputs under
 ``OUT/<plant>/{filter,joint}/`` and the table ``OUT/codesign.md`` and ``.json`` (held-out batch,
 exact friction).
 """
@@ -22,38 +24,17 @@ import sys
 from pathlib import Path
 
 import jax
-import numpy as np
 
 import jaxftc
 from jaxftc.provenance import atomic_write_bytes, record, write_json
 
 from .config import TuningConfig
-from .objective import Objective, evaluate, run_keys
-from .parameters import resolve
-from .run import default_smoothing, tune
+from .run import EFFORT_SHARE, default_smoothing, effort_weight, tune
 from .setting import monte_carlo_setting
-
-EFFORT_SHARE = 0.1
-"""Effort term over tracking term at the paper's gains (the effort weight's definition)."""
 
 FILTER = ["filter.forgetting_factor", "filter.bandwidth"]
 CONTROLLER = ["controller.state_weight", "controller.input_weight"]
 LQR_PLANTS = ("cart_pole", "two_mass")
-
-
-def effort_weight(scenario, dist, config: TuningConfig) -> float:
-    """The control-effort weight that makes the effort term ``EFFORT_SHARE`` of the tracking
-    term at the scenario's gains, on the training batch with the training surrogate."""
-    params = resolve(scenario, FILTER)
-    smoothing = default_smoothing(scenario) if config.smoothing is None else config.smoothing
-    loop = jaxftc.build(scenario.with_overrides({"friction.smoothing": smoothing}))
-    objective = Objective(params, (0.0, 1.0, 0.0), dist, remat=False)
-    _, m = evaluate(
-        objective, np.asarray(params.initial), loop, run_keys(config.seed, config.batch)
-    )
-    tracking = float(np.mean(np.asarray(m.tracking_rmse) ** 2))
-    effort = float(np.mean(np.asarray(m.control_effort) ** 2))
-    return EFFORT_SHARE * tracking / effort
 
 
 def run(plants, steps: int, out: Path, log=None) -> dict:
@@ -61,8 +42,9 @@ def run(plants, steps: int, out: Path, log=None) -> dict:
     rows = []
     for name in plants:
         scenario, dist = monte_carlo_setting(jaxftc.default_scenario(name), {})
-        base = TuningConfig.from_table({"steps": steps})
-        weight = effort_weight(scenario, dist, base)
+        base = TuningConfig.from_table({"steps": steps, "objective": {"tracking": 1.0}})
+        smoothing = default_smoothing(scenario) if base.smoothing is None else base.smoothing
+        weight = effort_weight(scenario, dist, base, smoothing)
         objective = {"tracking": 1.0, "control_effort": weight}
         results = {}
         for label, names in (("filter", FILTER), ("joint", CONTROLLER + FILTER)):

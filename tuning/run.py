@@ -28,6 +28,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxftc import Scenario, ScenarioError, build
+from jaxftc import Scenario, build
 from jaxftc.plants.base import stack
 from jaxftc.provenance import atomic_write_bytes, write_json
 
@@ -54,6 +55,25 @@ def velocity_unit(scenario: Scenario) -> str:
     """Unit of the plant's sliding velocity (the friction surrogate's ``eps``)."""
     plant = scenario.plant_model
     return plant.states[plant.velocity_index].unit
+
+
+EFFORT_SHARE = 0.1
+"""Default control-effort weight when a controller weight is tuned: the effort term is this
+fraction of the rest of the objective at the starting gains (see :func:`effort_weight`)."""
+
+
+def effort_weight(scenario: Scenario, distribution, config: TuningConfig, smoothing: float):
+    """The ``control_effort`` weight ``w`` with ``w E[u^2] = EFFORT_SHARE J0``, ``J0`` the
+    objective of ``config``'s weights at the scenario's gains, on the training batch with the
+    training surrogate (what ``jaxftc tune`` adds when it tunes a controller weight and the
+    objective has no effort term)."""
+    params = resolve(scenario, ["filter.forgetting_factor"])
+    loop = build(scenario.with_overrides({"friction.smoothing": smoothing}))
+    objective = obj.Objective(params, config.weights, distribution, remat=False)
+    keys = obj.run_keys(config.seed, config.batch)
+    j0, m = obj.evaluate(objective, jnp.asarray(params.initial), loop, keys)
+    effort = float(np.mean(np.asarray(m.control_effort) ** 2))
+    return EFFORT_SHARE * float(j0) / effort
 
 
 def default_smoothing(scenario: Scenario) -> float:
@@ -111,14 +131,16 @@ def tune(
     bounds = {n: (lo, hi) for n, lo, hi in config.bounds}
     params = resolve(scenario, config.params, bounds, config.bound_factor, dist)
     controller = [n for n in params.names if n.startswith("controller.")]
+    smoothing = default_smoothing(scenario) if config.smoothing is None else config.smoothing
     if controller and dict(zip(TERMS, config.weights, strict=True))["control_effort"] == 0:
-        raise ScenarioError(
-            f"tuning.objective: tuning {', '.join(controller)} needs a control_effort weight "
-            "(e.g. --objective 'tracking=1,control_effort=1e-3'): without one the tuner wins by "
-            "raising the gains until u saturates"
+        # Without a price on u the tuner would raise the feedback gains until u saturates.
+        weight = effort_weight(scenario, dist, config, smoothing)
+        config = replace(config, objective=(*config.objective, ("control_effort", weight)))
+        say(
+            f"tuning {', '.join(controller)}: control_effort weight {weight:.4g} added (the "
+            f"effort term {EFFORT_SHARE:g} of the objective at the starting gains)"
         )
     objective = obj.Objective(params, config.weights, dist, config.remat)
-    smoothing = default_smoothing(scenario) if config.smoothing is None else config.smoothing
     train_loop = build(scenario.with_overrides({"friction.smoothing": smoothing}))
     exact_loop = build(scenario.with_overrides({"friction.smoothing": 0.0}))
     train_keys = obj.run_keys(config.seed, config.batch)
