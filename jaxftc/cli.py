@@ -20,7 +20,9 @@ Exit codes (the same for every command, tools included: :mod:`jaxftc.commandline
      limit (``simulation.state_limit``; where that is ``inf``, the plant's own
      ``divergence_limits``, which the Monte Carlo uses: cart-pole 5 m and 1 rad). One line
      says when and where; the outputs are written (``summary.json`` has ``failure``).
-130  interrupted (Ctrl-C)
+130  interrupted (Ctrl-C, at any moment): one line, and the process ends at once; ``montecarlo``
+     first finishes the chunk or output file it is on (a second Ctrl-C quits now), keeps every
+     saved chunk, and ``--resume DIR`` completes the run.
 ==== =========================================================================================
 """
 
@@ -271,8 +273,14 @@ def _version() -> str:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(args.func, args)
+    """The ``jaxftc`` command; ``argv`` default: the command line (this process is then the
+    command: see :func:`~jaxftc.commandline.run`'s ``final``). Returns the exit code."""
+
+    def command(argv):
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+
+    return run(command, argv, final=argv is None)
 
 
 if __name__ == "__main__":

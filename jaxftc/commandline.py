@@ -305,17 +305,136 @@ def tool_sections() -> tuple[str, ...]:
     return tuple(out)
 
 
-def run(func, args) -> int:
+def _quit_interrupted() -> None:
+    """Say so, flush, and end the process with :data:`EXIT_INTERRUPTED` at once.
+
+    ``os._exit``: the interrupt may have come while XLA was still computing on its own threads
+    (asynchronous dispatch), and tearing the interpreter down under them crashes (a segfault,
+    exit 139). What a command had finished is on disk already (written atomically)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os.write(2, b"jaxftc: interrupted\n")
+    os._exit(EXIT_INTERRUPTED)
+
+
+class _Sigint:
+    """The SIGINT handler of :func:`run`: remembers the interrupt (so that one raised where
+    Python ignores exceptions, in a ``__del__`` or a weakref callback, still ends the command
+    with 130), raises ``KeyboardInterrupt`` unless a :class:`SafeInterrupts` block defers it,
+    and quits at once on a second Ctrl-C."""
+
+    def __init__(self):
+        self.requested = False
+        self.deferred: SafeInterrupts | None = None
+
+    def __call__(self, signum, frame):
+        if self.requested:
+            _quit_interrupted()
+        self.requested = True
+        if self.deferred is not None:
+            # os.write, not print: the handler may run while the main thread is inside a write
+            # to sys.stderr (the progress bar), and a buffered stream is not reentrant.
+            os.write(
+                2,
+                f"\n{self.deferred.what}: interrupt: stopping at the next safe point, what is "
+                "finished is kept (Ctrl-C again to quit now)\n".encode(),
+            )
+            return
+        raise KeyboardInterrupt
+
+
+_sigint: _Sigint | None = None
+
+
+class SafeInterrupts:
+    """Ctrl-C as a request, acted on where the command says it is safe (a context manager).
+
+    Inside the ``with`` block (under :func:`run`) the first SIGINT only records the request;
+    the command calls :meth:`check` between its stages (after a chunk is saved, between output
+    files), which raises ``KeyboardInterrupt`` there, never in the middle of an XLA
+    computation. A second SIGINT quits at once (exit code 130). Outside :func:`run` it only
+    provides :meth:`check` of a request that never comes.
+
+    Args:
+        what: the command's name in the message.
+    """
+
+    def __init__(self, what: str = "jaxftc"):
+        self.what = what
+
+    @property
+    def requested(self) -> bool:
+        return _sigint is not None and _sigint.requested
+
+    def check(self) -> None:
+        """Raise ``KeyboardInterrupt`` if Ctrl-C was pressed."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __enter__(self):
+        if _sigint is not None:
+            _sigint.deferred = self
+        return self
+
+    def __exit__(self, *exc):
+        if _sigint is not None and _sigint.deferred is self:
+            _sigint.deferred = None
+        return False
+
+
+def run(func, args, final: bool = False) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
     decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
-    Ctrl-C into one line and exit code 130."""
+    Ctrl-C at any moment into one line and exit code 130.
+
+    On Ctrl-C the process ends at once (:func:`_quit_interrupted`, ``os._exit``), also when the
+    interrupt was swallowed on the way (the command then ends with 130 when it returns).
+
+    Args:
+        func: the command, ``func(args) -> int``.
+        args: its argument.
+        final: this process ends when ``run`` returns (a console script, ``argv`` from the
+            command line): a Ctrl-C during the interpreter's shutdown (JAX's exit handlers run
+            for up to a second) then also exits 130, instead of being ignored. Otherwise the
+            previous SIGINT handler is restored.
+    """
+    import signal
+    import threading
+
+    global _sigint
     from .nlga import DesignError
 
+    main_thread = threading.current_thread() is threading.main_thread()
+    handler, previous = _Sigint(), None
+    if main_thread:
+        previous = signal.signal(signal.SIGINT, handler)
+        _sigint = handler
     try:
-        return func(args)
-    except (ScenarioError, DesignError) as e:
-        print(f"jaxftc: error: {printable(e)}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("jaxftc: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        try:
+            status = func(args)
+        except (ScenarioError, DesignError) as e:
+            if handler.requested:
+                _quit_interrupted()
+            print(f"jaxftc: error: {printable(e)}", file=sys.stderr)
+            status = EXIT_USAGE
+        except BaseException as e:
+            # A KeyboardInterrupt, or one that a C++ callback turned into another exception.
+            if handler.requested or isinstance(e, KeyboardInterrupt):
+                _quit_interrupted()
+            raise
+        if handler.requested:
+            _quit_interrupted()
+    finally:
+        if main_thread:
+            _sigint = None
+            signal.signal(signal.SIGINT, previous)
+    if final and main_thread:
+        signal.signal(signal.SIGINT, _exit_interrupted)
+    return status
+
+
+def _exit_interrupted(signum, frame):
+    _quit_interrupted()

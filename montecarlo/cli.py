@@ -23,6 +23,7 @@ import sys
 
 from jaxftc.commandline import (
     ArgumentParser,
+    SafeInterrupts,
     add_scenario_options,
     enable_dtype,
     load_scenario_args,
@@ -192,6 +193,8 @@ def _start_local_processes(args) -> list[subprocess.Popen]:
 
 
 def command(args) -> int:
+    """Validate, then run (Ctrl-C: stops after the current chunk or output file, exit 130;
+    ``--resume`` completes the run)."""
     cfg, directory, resume = resolve(args)
     check_local_processes(args)
     from .runner import check_resources
@@ -200,9 +203,14 @@ def command(args) -> int:
     if not args.process_id:  # process 0 writes the outputs
         output_directory(directory, "--resume" if resume else "--out")
     enable_dtype(cfg.dtype)
+    with SafeInterrupts("montecarlo") as interrupts:
+        return _command_and_processes(args, cfg, directory, resume, interrupts)
+
+
+def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
     children = _start_local_processes(args) if (args.local_processes or 1) > 1 else []
     try:
-        status = _command(args, cfg, directory, resume)
+        status = _command(args, cfg, directory, resume, interrupts.check)
     except BaseException:
         # Without process 0 the others would wait for the coordinator until they time out.
         for c in children:
@@ -223,7 +231,7 @@ def command(args) -> int:
     return status
 
 
-def _command(args, cfg, directory, resume) -> int:
+def _command(args, cfg, directory, resume, check_interrupt) -> int:
     if args.coordinator or args.num_processes:
         import jax
 
@@ -234,7 +242,13 @@ def _command(args, cfg, directory, resume) -> int:
         )
     from .runner import run
 
-    summary = run(cfg, directory, resume=resume, progress=not args.no_progress)
+    summary = run(
+        cfg,
+        directory,
+        resume=resume,
+        progress=not args.no_progress,
+        check_interrupt=check_interrupt,
+    )
     import jax
 
     if jax.process_index() != 0:
@@ -256,10 +270,12 @@ def _command(args, cfg, directory, resume) -> int:
 
 
 def main(argv=None) -> int:
-    parser = ArgumentParser(prog="python -m montecarlo", description=__doc__)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    return run_cli(command, args)
+    def parse_and_run(argv):
+        parser = ArgumentParser(prog="python -m montecarlo", description=__doc__)
+        add_arguments(parser)
+        return command(parser.parse_args(argv))
+
+    return run_cli(parse_and_run, argv, final=argv is None)
 
 
 __all__ = ["add_parser", "command", "main"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +79,7 @@ def run(
     resume: bool = False,
     progress: bool = True,
     max_chunks: int | None = None,
+    check_interrupt: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Compute (or complete) a Monte Carlo in ``directory``.
 
@@ -87,6 +89,10 @@ def run(
         resume: the directory must already hold this configuration.
         progress: tqdm progress bar on stderr (runs/s and ETA).
         max_chunks: stop after computing this many new chunks (tests of interruption).
+        check_interrupt: called between stages (after each saved chunk, before the envelope,
+            between the output files), where stopping is safe: no computation is in flight
+            and what is finished is on disk. It raises (``KeyboardInterrupt``) to stop
+            (:class:`jaxftc.commandline.SafeInterrupts`).
 
     Returns:
         The summary (also in ``summary.json``), or ``{"complete": False, ...}`` when stopped
@@ -94,6 +100,7 @@ def run(
     """
     directory = Path(directory)
     main = jax.process_index() == 0
+    check = check_interrupt or (lambda: None)
     if main:
         store.claim(directory, cfg, resume)
     t_start = time.perf_counter()
@@ -107,9 +114,11 @@ def run(
     for k in range(n_chunks):
         got = store.load_chunk(directory, k, k * c, min((k + 1) * c, n))
         (results.append(got) if got is not None else missing.append(k))
+    check()
     t0 = time.perf_counter()
     engine.compile() if missing else None
     compile_s = time.perf_counter() - t0
+    check()
     done_before = sum(r.index.size for r in results)
     bar = None
     if progress and main:
@@ -119,20 +128,23 @@ def run(
         bar.set_postfix_str(f"compile {compile_s:.1f}s, {len(engine.devices)} devices")
     t1 = time.perf_counter()
     computed = 0
-    for k in missing:
-        if max_chunks is not None and computed >= max_chunks:
-            break
-        start, stop = k * c, min((k + 1) * c, n)
-        res = engine.run_chunk(start, stop)
-        if main:
-            store.save_chunk(directory, k, res)
-        results.append(res)
-        computed += 1
+    try:
+        for k in missing:
+            if max_chunks is not None and computed >= max_chunks:
+                break
+            start, stop = k * c, min((k + 1) * c, n)
+            res = engine.run_chunk(start, stop)
+            if main:
+                store.save_chunk(directory, k, res)
+            results.append(res)
+            computed += 1
+            if bar is not None:
+                bar.update(stop - start)
+            check()
+    finally:
         if bar is not None:
-            bar.update(stop - start)
+            bar.close()
     compute_s = time.perf_counter() - t1
-    if bar is not None:
-        bar.close()
     new_runs = sum(r.index.size for r in results) - done_before
     if len(results) < n_chunks:
         return {"complete": False, "chunks_done": len(results), "chunks": n_chunks}
@@ -143,10 +155,13 @@ def run(
         env = envelope(
             loop, cfg.distribution, cfg.seed, min(cfg.envelope_runs, n), cfg.envelope_samples
         )
+    check()
     if main:
         report.write_csv(directory / "runs.csv", result)
         write_json(directory / "summary.json", summary)
+        check()
         plots = report.plots(directory, cfg, result, env)
+        check()
         write_json(
             directory / "run.json",
             record(

@@ -199,7 +199,10 @@ def cmd_tune(args) -> int:
 
 def main(argv=None) -> int:
     """``python -m tuning [options]`` (the options of ``jaxftc tune``)."""
-    parser = ArgumentParser(prog="python -m tuning", description=__doc__)
-    add_tune_options(parser)
-    args = parser.parse_args(argv)
-    return run(cmd_tune, args)
+
+    def parse_and_run(argv):
+        parser = ArgumentParser(prog="python -m tuning", description=__doc__)
+        add_tune_options(parser)
+        return cmd_tune(parser.parse_args(argv))
+
+    return run(parse_and_run, argv, final=argv is None)
