@@ -67,7 +67,8 @@ def add_tune_options(parser: argparse.ArgumentParser) -> None:
         "--smoothing",
         type=float,
         metavar="EPS",
-        help="training friction tanh(v/EPS), m/s (default: 1e-3)",
+        help="training friction tanh(v/EPS), in the sliding-velocity unit (default: vs/20, "
+        "raised for RK4 stability: 1e-3 m/s on the cart-pole)",
     )
     a("--grid", type=int, metavar="N", help="check grid points per axis, 0 = none (default: 9)")
     a(
@@ -190,7 +191,7 @@ def cmd_tune(args) -> int:
             "tuned "
             + ", ".join(f"{k} = {v:.5g}" for k, v in report["tuned"].items())
             + f"; held-out friction-estimate RMS {h['initial']['friction_estimate_rms']:.4g}"
-            f" -> {h['tuned']['friction_estimate_rms']:.4g} N"
+            f" -> {h['tuned']['friction_estimate_rms']:.4g} {scenario.plant_model.input_unit}"
             f" ({h['friction_estimate_rms_reduction_percent']:.1f} % lower) -> {out}",
             file=sys.stderr,
         )
