@@ -14,6 +14,8 @@ The control law is ``u = -K (x_meas - x_ref)``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,20 +34,34 @@ def linearize(plant: Plant, params):
     Returns:
         ``(A, B)`` as float64 NumPy arrays, shapes ``(n, n)`` and ``(n, 1)``.
     """
-    n = plant.n_states
+    return _linearize(plant, tuple(float(v) for v in params))
+
+
+@functools.lru_cache(maxsize=64)
+def _linearize(plant: Plant, params: tuple[float, ...]):
     # In float64 where JAX has x64 enabled (else float32, as every other computation).
+    # Memoised: build checks the problem and designs the gain on the same linearisation.
     p = plant.Params(*(np.float64(v) for v in params))
     x0, u0 = plant.equilibrium(p)
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
+        x0 = jnp.asarray(np.asarray(x0, np.float64))
+        u0 = jnp.asarray(np.float64(u0))
+        a, b = _jacobians_at(plant, p, x0, u0)
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64).reshape(plant.n_states, 1)
+    a.flags.writeable = b.flags.writeable = False  # shared by every caller of the cache
+    return a, b
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _jacobians_at(plant: Plant, p, x0, u0):
+    # One compiled program: eager jacfwd compiles every primitive on its own (seconds).
+    n = plant.n_states
 
     def f(x, u):
         return jnp.stack(plant.vector_field(tuple(x[j] for j in range(n)), u, 0.0 * u, 0.0 * u, p))
 
-    with jax.default_device(jax.local_devices(backend="cpu")[0]):
-        x0 = jnp.asarray(np.asarray(x0, np.float64))
-        u0 = jnp.asarray(np.float64(u0))
-        a = jax.jacfwd(f, argnums=0)(x0, u0)
-        b = jax.jacfwd(f, argnums=1)(x0, u0)
-    return np.asarray(a, np.float64), np.asarray(b, np.float64).reshape(n, 1)
+    return jax.jacfwd(f, argnums=0)(x0, u0), jax.jacfwd(f, argnums=1)(x0, u0)
 
 
 def gain(plant: Plant, params, state_weight, input_weight):

@@ -102,13 +102,24 @@ def design(
     """
     out = DecoupledOutput(system, output)
     xs = jnp.asarray(sample_states)
-    grad = jax.vmap(jax.grad(lambda x: output(x, params)))(xs)
-    pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
-    lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
-    gain_d = np.asarray(jax.vmap(lambda x: out.disturbance_gain(x, params))(xs))
-    gain_f = np.asarray(jax.vmap(lambda x: out.m1(x, params))(xs))
-    scale_d = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(pd, axis=-1))
-    scale_f = np.asarray(jnp.linalg.norm(grad, axis=-1) * jnp.linalg.norm(lf, axis=-1))
+
+    # One compiled program (eagerly, every primitive compiles on its own: seconds).
+    @jax.jit
+    def conditions(xs, params):
+        grad = jax.vmap(jax.grad(lambda x: output(x, params)))(xs)
+        pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
+        lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
+        gain_d = jax.vmap(lambda x: out.disturbance_gain(x, params))(xs)
+        gain_f = jax.vmap(lambda x: out.m1(x, params))(xs)
+        norm = jnp.linalg.norm(grad, axis=-1)
+        return (
+            gain_d,
+            gain_f,
+            norm * jnp.linalg.norm(pd, axis=-1),
+            norm * jnp.linalg.norm(lf, axis=-1),
+        )
+
+    gain_d, gain_f, scale_d, scale_f = (np.asarray(v) for v in conditions(xs, params))
     names = state_names or tuple(f"x{j + 1}" for j in range(xs.shape[-1]))
 
     def where(i):
