@@ -92,8 +92,13 @@ class LoopConfig:
     from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
     :func:`rollout_metrics` does not grow with the horizon; faster on CPU, see
     :mod:`jaxftc.noise`; and the noise at sample ``k`` does not depend on the horizon);
+    ``"counter"`` draws the same ``n + 1`` values per sample from a cheap counter-based hash
+    of ``(key, k, j)`` instead (:mod:`jaxftc.noise`, "counter stream": two multiply-xorshift
+    mixers per value instead of six Threefry hashes per sample, and Wichura's inverse normal
+    CDF instead of ``erf_inv``; per step, horizon-independent, reproducible, for samples
+    ``k < 2**32 / (n + 1)``; about 0.8x the step time of ``"per_step"`` on CPU at batch 4096);
     ``"block"`` draws the whole
-    ``(n_steps, n)`` noise and ``(n_steps,)`` disturbance arrays up front. Both are white Gaussian
+    ``(n_steps, n)`` noise and ``(n_steps,)`` disturbance arrays up front. All are white Gaussian
     with the configured std, drawn in float32 for every dtype; they are different realisations.
     """
 
@@ -104,7 +109,7 @@ class LoopConfig:
             )
 
 
-NOISE_STREAMS = ("block", "per_step")
+NOISE_STREAMS = ("block", "per_step", "counter")
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["config"])
@@ -424,8 +429,8 @@ class _Carry(NamedTuple):
     acc: object
     diverged: Array
     nonfinite: Array
-    draw: tuple  # per-step noise: sample k's n + 1 standard normals (float32), else ()
-    next_key: object  # per-step noise: noise.sample_key(key, k + 1), else ()
+    draw: tuple  # per_step/counter noise: sample k's n + 1 standard normals (float32), else ()
+    next_key: object  # per_step noise: noise.sample_key(key, k + 1), else ()
 
 
 def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat: bool = False):
@@ -440,7 +445,10 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     n = cfg.n_steps
     times = jnp.arange(n, dtype=dtype) * p.sample_time
     per_step = cfg.noise_stream == "per_step"
-    if per_step:
+    counter = cfg.noise_stream == "counter"
+    if counter:
+        run_words = noise.counter_key(key)
+    if per_step or counter:
         noise_inputs = (jnp.arange(n, dtype=jnp.uint32),)
     else:
         k_noise, k_dist = jax.random.split(key)
@@ -460,7 +468,7 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     vi = plant.velocity_index
 
     def step(c: _Carry, inputs):
-        if per_step:
+        if per_step or counter:
             t, k = inputs
             # = jax.random.normal(fold_in(key, k), (n + 1,), float32) (jaxftc.noise),
             # pipelined: sample k's draw was made in step k - 1 and sample k + 2's key is made
@@ -468,8 +476,12 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             # otherwise copy the hashes into every kernel that reads the measurement (about
             # 3x slower).
             draw = [v.astype(dtype) for v in c.draw]
-            next_draw = noise.sample_normals(c.next_key, nx + 1)
-            next_key = noise.sample_key(key, k + jnp.uint32(2))
+            if counter:  # pipelined the same way (measured: as fast as drawing in the step)
+                next_draw = noise.counter_normals(run_words, k + jnp.uint32(1), nx + 1)
+                next_key = ()
+            else:
+                next_draw = noise.sample_normals(c.next_key, nx + 1)
+                next_key = noise.sample_key(key, k + jnp.uint32(2))
             noise_k = tuple(draw[j] * p.noise_std[j] for j in range(nx))
             d_k = draw[nx] * p.disturbance_std
         else:
@@ -563,6 +575,8 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     if per_step:
         draw0 = noise.step_normals(key, jnp.uint32(0), nx + 1)
         key1 = noise.sample_key(key, jnp.uint32(1))
+    elif counter:
+        draw0, key1 = noise.counter_normals(run_words, jnp.uint32(0), nx + 1), ()
     else:
         draw0 = key1 = ()
     states0 = tuple(
