@@ -1,6 +1,9 @@
 """Where a rollout step's time goes, kernel by kernel: XLA:CPU's own trace of one call.
 
-    python benchmarks/profile_rollout.py [--batch B] [--steps N] [--dtype D] [--out DIR]
+    python benchmarks/profile_rollout.py [--batch B] [--steps N] [--dtype D]
+        [--noise-stream S] [--out DIR]
+    python benchmarks/profile_rollout.py --compare per_step,counter [--batches 1,64,1024,4096]
+        [--rounds R] [--dtype D] [--out DIR]
 
 Runs ``vmap(jaxftc.rollout_metrics)`` at one batch size in a worker pinned to one core (as the
 ``one-core`` mode of the throughput benchmarks), with ``--xla_cpu_enable_xprof_traceme`` so
@@ -12,6 +15,12 @@ batch) and which of them hash or transform the noise (Threefry ``xor``, ``erf_in
 time per run-step is given too.
 
 Writes ``profile_rollout.md`` and ``.json`` under ``--out``.
+
+``--compare`` instead times whole rollouts untraced, one program per noise stream and batch
+size, in one pinned worker: ``--rounds`` interleaved rounds (each stream once per round, in
+turn), reported as the median ns per run-step of each and the median of the per-round ratios
+to the first stream; with the load average before and after. Writes
+``profile_rollout_compare.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import re
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,7 +55,112 @@ def fusion_contents(hlo_text: str) -> dict[str, collections.Counter]:
     return out
 
 
+def _loop(spec: dict, n_steps: int, noise_stream: str):
+    import jaxftc
+
+    scenario = jaxftc.Scenario().with_overrides(
+        {
+            "simulation.duration": n_steps * 1e-3,
+            "compensator.switch_on": 0.0,
+            "simulation.dtype": spec["dtype"],
+        }
+    )
+    return jaxftc.build(scenario).with_config(noise_stream=noise_stream)
+
+
+def compare_steps(batch: int) -> int:
+    """Steps per timed call at ``batch``: about 2**20 run-steps, 256 to 8192 steps."""
+    return min(8192, max(256, (1 << 20) // batch))
+
+
+def compare_worker(spec: dict) -> dict:
+    import jax
+
+    if spec["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jaxftc
+
+    load_before = os.getloadavg()
+    streams = spec["compare"]
+    rows = []
+    for batch in spec["batches"]:
+        n = compare_steps(batch)
+        keys = jax.random.split(jax.random.key(0), batch)
+        fns = {}
+        for stream in streams:
+            loop = _loop(spec, n, stream)
+            f, _ = cm.compile_jax(jax.vmap(jaxftc.rollout_metrics, in_axes=(None, 0)), loop, keys)
+            fns[stream] = partial(f, loop, keys)
+        times = cm.interleaved(fns, spec["rounds"])
+        ns = {k: [1e9 * t / (batch * n) for t in v] for k, v in times.items()}
+        rows.append(
+            dict(
+                batch=batch,
+                steps=n,
+                ns_per_run_step={k: cm.median(v) for k, v in ns.items()},
+                ratio_to_first={k: cm.paired_ratio(v, ns[streams[0]]) for k, v in ns.items()},
+                rounds_ns=ns,
+            )
+        )
+    return dict(
+        spec=spec,
+        rows=rows,
+        load_average_before=load_before,
+        load_average_after=os.getloadavg(),
+        provenance=cm.provenance(spec["dtype"]),
+        cpus_allowed=sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+    )
+
+
+def compare_main(args) -> int:
+    streams = args.compare.split(",")
+    spec = dict(
+        compare=streams,
+        batches=[int(b) for b in args.batches.split(",")],
+        rounds=args.rounds,
+        dtype=args.dtype,
+    )
+    res = cm.run_worker(Path(__file__), spec, cm.xla_env("one-core", 1), pin=True)
+    prov = res["provenance"]
+    table = [
+        [r["batch"], r["steps"]]
+        + [r["ns_per_run_step"][s] for s in streams]
+        + [r["ratio_to_first"][s] for s in streams[1:]]
+        for r in res["rows"]
+    ]
+    md = "\n".join(
+        [
+            "# Whole rollout per noise stream (untraced, interleaved rounds)",
+            "",
+            f"Machine: {cm.machine_line(prov)}. One XLA CPU device, worker pinned to one core "
+            f"(CPUs allowed: {res['cpus_allowed']}). {args.dtype}, cart-pole default scenario "
+            f"(compensation from t = 0), `vmap(jaxftc.rollout_metrics)`, {args.rounds} "
+            "interleaved rounds; medians. Load average (1/5/15 min) before "
+            + "/".join(f"{x:.2f}" for x in res["load_average_before"])
+            + ", after "
+            + "/".join(f"{x:.2f}" for x in res["load_average_after"])
+            + ".",
+            "",
+            cm.markdown_table(
+                ["batch", "steps"]
+                + [f"{s} ns per run-step" for s in streams]
+                + [f"{s} / {streams[0]} (median of per-round ratios)" for s in streams[1:]],
+                table,
+            ),
+        ]
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "profile_rollout_compare.md").write_text(md + "\n")
+    (args.out / "profile_rollout_compare.json").write_text(json.dumps(res, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    print(md)
+    return 0
+
+
 def worker(spec: dict) -> dict:
+    if "compare" in spec:
+        return compare_worker(spec)
     import jax
 
     if spec["dtype"] == "float64":
@@ -55,14 +170,7 @@ def worker(spec: dict) -> dict:
     import jaxftc
 
     batch, n = spec["batch"], spec["steps"]
-    scenario = jaxftc.Scenario().with_overrides(
-        {
-            "simulation.duration": n * 1e-3,
-            "compensator.switch_on": 0.0,
-            "simulation.dtype": spec["dtype"],
-        }
-    )
-    loop = jaxftc.build(scenario)
+    loop = _loop(spec, n, spec["noise_stream"])
     keys = jax.random.split(jax.random.key(0), batch)
     f, compile_s = cm.compile_jax(jax.vmap(jaxftc.rollout_metrics, in_axes=(None, 0)), loop, keys)
     contents = fusion_contents(f.as_text())
@@ -95,6 +203,7 @@ def worker(spec: dict) -> dict:
                 ns_per_run_step=ns / (batch * n),
                 ops=sum(ops.values()),
                 threefry_xor=ops.get("xor", 0),
+                multiply=ops.get("multiply", 0),
                 erf_inv=ops.get("log-plus-one", 0),
             )
         )
@@ -115,11 +224,28 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=4096)
     p.add_argument("--steps", type=int, default=256)
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument(
+        "--noise-stream",
+        choices=("per_step", "counter", "block"),
+        default="per_step",
+        help="LoopConfig.noise_stream of the profiled loop (default per_step)",
+    )
+    p.add_argument(
+        "--compare",
+        default=None,
+        help="comma-separated noise streams: time whole rollouts of each, interleaved",
+    )
+    p.add_argument("--batches", default="1,64,1024,4096", help="with --compare")
+    p.add_argument("--rounds", type=int, default=7, help="with --compare: interleaved rounds")
     args = p.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
-    spec = dict(batch=args.batch, steps=args.steps, dtype=args.dtype)
+    if args.compare:
+        return compare_main(args)
+    spec = dict(
+        batch=args.batch, steps=args.steps, dtype=args.dtype, noise_stream=args.noise_stream
+    )
     env = cm.xla_env("one-core", 1)
     env["XLA_FLAGS"] += " --xla_cpu_enable_xprof_traceme=true"
     res = cm.run_worker(Path(__file__), spec, env, pin=True)
