@@ -66,7 +66,10 @@ mode). Value ``j`` (``0 <= j < n``) of sample ``k`` of a run is, with ``+`` and 
 Limits: for a fixed run the map ``c -> h`` is a bijection, so the stream has period ``2**32``
 values: samples ``k < 2**32 / n`` (858 993 459 samples for the cart-pole's ``n = 5``, i.e.
 about 10 days of 1 kHz sampling); past that the counter wraps and values repeat. The values
-depend on the key, ``k`` and ``j`` only: not on the batch, the horizon, chunking or device.
+depend on the key, ``k``, ``j`` (and ``n``) only: not on the batch, the horizon or chunking.
+The hash and the uniform are integer arithmetic, the same on every device; the normal is
+float32 ``log``, ``sqrt`` and polynomials, the same bits in every XLA:CPU program (see
+:func:`normal_quantile`), but another backend's ``log`` may round it differently.
 It is not a cryptographic generator and is not ``jax.random``'s numbers: it is a different
 realisation of white Gaussian noise (``tests/test_noise_counter.py`` checks its moments,
 tails, KS/Anderson-Darling fit and serial, cross-word and cross-seed correlation). Per value it
@@ -231,16 +234,25 @@ def _horner(coefficients, x: Array) -> Array:
     return acc
 
 
+@jax.jit
 def normal_quantile(q: Array) -> Array:
     """``Phi^-1(1/2 + q)`` for float32 ``q`` in ``(-1/2, 1/2)`` with ``1/2 - |q| >= 1e-11``:
-    AS 241 ``PPND7`` (module docstring, step 4), one division for both regions."""
+    AS 241 ``PPND7`` (module docstring, step 4), one division for both regions.
+
+    XLA:CPU contracts ``a * b + c`` into one fused multiply-add inside a kernel, so the same
+    polynomial rounds differently where a program splits it over kernels (op by op, eagerly; or
+    fused with the hash at batch 1 but not at batch 64: 1-2 ulp apart in 10-30 % of values).
+    As one jitted function behind optimisation barriers it is one kernel in every program
+    measured (eager, jit, vmap, scan, rollouts of any batch and horizon;
+    ``tests/test_noise_counter.py``), bit for bit."""
     f32 = np.float32
+    q = lax.optimization_barrier(q)
     r = f32(0.180625) - q * q
     s = jnp.sqrt(-jnp.log(f32(0.5) - jnp.abs(q))) - f32(1.6)
     central = jnp.abs(q) <= f32(0.425)
     num = jnp.where(central, q * _horner(_PPND7_A, r), jnp.sign(q) * _horner(_PPND7_C, s))
     den = jnp.where(central, _horner(_PPND7_B, r), _horner(_PPND7_D, s))
-    return num / den
+    return lax.optimization_barrier(num / den)
 
 
 def counter_normals(run: tuple[Array, Array], k: Array, n: int) -> tuple[Array, ...]:
