@@ -1,23 +1,27 @@
 """``jaxftc montecarlo`` (and ``python -m montecarlo``): the robustness Monte Carlo.
 
+Process layout. On a CPU the run is split, by default, over one process per usable core: this
+process starts the others (``python -m montecarlo --resume DIR``, each pinned to its core with
+``sched_setaffinity`` and given one XLA CPU device); every process claims whole chunks through
+files in ``DIR/chunks`` and saves each when done; this one then writes the outputs. A run's
+results depend on its index only (``montecarlo.engine``), and every process runs the same
+one-device program, so the layout does not change them (bit for bit). It is the fastest way to
+use several cores: XLA:CPU spreads the small kernels of one rollout step over its thread pool
+when it may use several cores, and the hand-offs cost more than they save
+(``benchmarks/montecarlo_throughput.py`` measures each layout). ``--local-processes 1`` runs in
+this process only, on every core XLA is given; the default is one process wherever JAX has an
+accelerator or ``XLA_FLAGS`` asks for several host devices.
+
 Multi-host: start the same command on every host with ``--coordinator HOST:PORT
 --num-processes P --process-id I`` (``jax.distributed.initialize``); every process computes its
-shard of each chunk, process 0 writes the outputs. Without these options the run uses the
-local devices only (on CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` gives K).
-
-``--local-processes P`` is the multi-host path on one machine: this process starts ``P - 1``
-copies of itself, each pinned to its own core (``sched_setaffinity``) with one XLA CPU device,
-coordinated through ``jax.distributed`` on localhost. On CPU that is the fastest way to use
-several cores: XLA:CPU runs the small kernels of a rollout step concurrently on its thread pool
-when it may use several cores, and the hand-offs between threads cost more than they save
-(``benchmarks/montecarlo_throughput.py`` measures both).
+shard of each chunk, process 0 writes the outputs. Without these options the run uses this
+machine only.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 
@@ -58,8 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="P",
-        help="run as P processes on this machine, one per core (jax.distributed on localhost)",
+        help="processes on this machine, one pinned to each core (default: one per usable core "
+        "on a CPU-only JAX, else 1; 1: this process only)",
     )
+    # A process started by another to share its chunks (see the module docstring).
+    p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
 
 
 def add_parser(subparsers) -> None:
@@ -177,26 +184,32 @@ def check_local_processes(args) -> None:
         )
 
 
-def child_argv(args, coordinator: str, num_processes: int, process_id: int) -> list[str]:
-    """The command line of local process ``process_id``: this run's options, as its own."""
-    argv = [sys.executable, "-m", "montecarlo"]
-    if args.config:
-        argv += ["--config", str(args.config)]
-    for item in args.overrides or ():
-        argv += ["--set", item]
-    for flag, value in (
-        ("--runs", args.runs),
-        ("--chunk-size", args.chunk_size),
-        ("--seed", args.seed),
-        ("--dtype", args.dtype),
-        ("--out", args.out),
-        ("--resume", args.resume),
-    ):
-        if value is not None:
-            argv += [flag, str(value)]
-    argv += ["--no-progress", "--coordinator", coordinator]
-    argv += ["--num-processes", str(num_processes), "--process-id", str(process_id)]
-    return argv
+def default_processes(args) -> int:
+    """How many local processes share the chunks when ``--local-processes`` is not given: one
+    per usable core on a CPU-only JAX; 1 under ``--coordinator``, where ``XLA_FLAGS`` sets a
+    host device count, where ``JAX_PLATFORMS`` names another platform, or where a JAX plugin
+    for an accelerator is installed."""
+    if args.coordinator or args.num_processes is not None:
+        return 1
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return 1
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms and platforms != "cpu":
+        return 1
+    if not platforms:
+        from importlib import metadata, util
+
+        if metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None:
+            return 1
+    return len(_usable_cpus())
+
+
+def worker_argv(directory: str, worker: int) -> list[str]:
+    """The command line of local process ``worker``: the run stored in ``directory``."""
+    return [sys.executable, "-m", "montecarlo", "--resume", str(directory), "--no-progress"] + [
+        "--worker",
+        str(worker),
+    ]
 
 
 def _pin(cpu: int) -> None:
@@ -204,46 +217,88 @@ def _pin(cpu: int) -> None:
         os.sched_setaffinity(0, {cpu})
 
 
-def _start_local_processes(args) -> list[subprocess.Popen]:
-    """Start processes 1 .. P-1 pinned to cores, pin this one (process 0) to the first core,
-    one XLA CPU device each; returns the children. Must run before JAX starts its backend."""
-    import jax
+class LocalProcesses:
+    """Processes ``1 .. P-1`` of a run that share its chunks (``--worker I``), each pinned to
+    its own core by itself; this one is process 0, pinned to the first core. Must start before
+    JAX starts its backend here. Each one's stderr goes to a temporary file, shown when it
+    fails. They run in sessions of their own, so that Ctrl-C reaches this process alone: it
+    asks them to stop (:meth:`stop`); and each stops by itself, after its current chunk,
+    when this process is gone."""
 
-    n = args.local_processes
-    cpus = _usable_cpus()
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    coordinator = f"127.0.0.1:{port}"
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = " ".join(
-        f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
-    )
-    env["JAX_NUM_CPU_DEVICES"] = "1"
-    children = [
-        subprocess.Popen(
-            child_argv(args, coordinator, n, i),
-            env=env,
-            stdout=subprocess.DEVNULL,
-            preexec_fn=lambda cpu=cpus[i]: _pin(cpu),
+    def __init__(self, directory, processes: int):
+        import tempfile
+
+        self.cpus = _usable_cpus()[:processes]
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = " ".join(
+            f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
         )
-        for i in range(1, n)
-    ]
-    _pin(cpus[0])
-    jax.config.update("jax_num_cpu_devices", 1)
-    args.coordinator, args.num_processes, args.process_id = coordinator, n, 0
-    return children
+        env["JAX_NUM_CPU_DEVICES"] = "1"
+        env["JAXFTC_PARENT_PID"] = str(os.getpid())
+        self.logs, self.children = [], []
+        for i in range(1, processes):
+            log = tempfile.TemporaryFile()
+            env["JAXFTC_PIN_CPU"] = str(self.cpus[i])
+            self.children.append(
+                subprocess.Popen(
+                    worker_argv(directory, i),
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=log,
+                    # A terminal's Ctrl-C reaches this process only; it stops the others
+                    # itself (stop), once each.
+                    start_new_session=True,
+                )
+            )
+            self.logs.append(log)
+        _pin(self.cpus[0])
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", 1)
+
+    def running(self) -> bool:
+        return any(c.poll() is None for c in self.children)
+
+    def stop(self, timeout: float = 60.0) -> None:
+        """Ask the others to stop after their current chunk (SIGINT); kill those that have
+        not after ``timeout`` seconds."""
+        import signal
+        import time
+
+        for c in self.children:
+            if c.poll() is None:
+                c.send_signal(signal.SIGINT)
+        end = time.monotonic() + timeout
+        for c in self.children:
+            try:
+                c.wait(max(end - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                c.kill()
+                c.wait()
+
+    def failures(self) -> list[str]:
+        """One line per process that did not exit 0: its code and last line of stderr."""
+        out = []
+        for i, (c, log) in enumerate(zip(self.children, self.logs, strict=True), start=1):
+            code = c.wait()
+            if code:
+                log.seek(0)
+                lines = log.read().decode(errors="replace").strip().splitlines()
+                out.append(f"process {i} exited with {code}" + (f": {lines[-1]}" if lines else ""))
+        return out
 
 
 def command(args) -> int:
     """Validate, then run (Ctrl-C: stops after the current chunk or output file, exit 130;
     ``--resume`` completes the run)."""
+    if args.worker is not None:
+        return _work(args)
     cfg, directory, resume = resolve(args)
     check_distributed(args)
     check_local_processes(args)
     from .runner import check_resources
 
-    check_resources(cfg, args.local_processes or 1)
+    check_resources(cfg)
     if not args.process_id:  # process 0 writes the outputs
         output_directory(
             directory, "--resume" if resume else "--out", files=FILES, dirs=("chunks",)
@@ -253,31 +308,61 @@ def command(args) -> int:
         return _command_and_processes(args, cfg, directory, resume, interrupts)
 
 
-def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
-    children = _start_local_processes(args) if (args.local_processes or 1) > 1 else []
-    try:
-        status = _command(args, cfg, directory, resume, interrupts.check)
-    except BaseException:
-        # Without process 0 the others would wait for the coordinator until they time out.
-        for c in children:
-            c.kill()
-        for c in children:
-            c.wait()
-        raise
-    if children:
-        import jax
+def _work(args) -> int:
+    """A local process started by another (``--worker I``): compute unclaimed chunks."""
+    cpu = os.environ.get("JAXFTC_PIN_CPU")
+    if cpu is not None:
+        _pin(int(cpu))
+    cfg, directory, _ = resolve(args)
+    enable_dtype(cfg.dtype)
+    from .runner import work
 
-        # The processes leave jax.distributed together (its shutdown is a barrier): waiting
-        # for them first would deadlock against their exit.
-        jax.distributed.shutdown()
-    codes = [c.wait() for c in children]
-    if any(codes):
-        print(f"montecarlo: local processes exited with {codes}", file=sys.stderr)
-        return 1
+    parent = int(os.environ.get("JAXFTC_PARENT_PID", "0"))
+
+    def check():
+        interrupts.check()
+        if parent and os.getppid() != parent:  # the first process is gone: stop
+            raise KeyboardInterrupt
+
+    with SafeInterrupts("montecarlo") as interrupts:
+        work(cfg, directory, check_interrupt=check)
+    return 0
+
+
+def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
+    processes = args.local_processes or default_processes(args)
+    if processes > 1:
+        from . import store
+
+        store.claim(directory, cfg, resume)
+        # No more processes than chunks left to compute.
+        chunk = cfg.chunk_size
+        n_chunks = -(-cfg.runs // chunk)
+        left = sum(
+            1
+            for k in range(n_chunks)
+            if store.load_chunk(directory, k, k * chunk, min((k + 1) * chunk, cfg.runs)) is None
+        )
+        processes = max(min(processes, left), 1)
+    local = None
+    if processes > 1:
+        from . import store
+
+        store.clear_claims(directory)
+        local = LocalProcesses(directory, processes)
+    try:
+        status = _command(args, cfg, directory, resume, interrupts.check, local, processes)
+    except BaseException:
+        if local is not None:
+            local.stop()
+        raise
+    if local is not None:
+        for line in local.failures():
+            print(f"montecarlo: warning: {line} (its chunks were computed here)", file=sys.stderr)
     return status
 
 
-def _command(args, cfg, directory, resume, check_interrupt) -> int:
+def _command(args, cfg, directory, resume, check_interrupt, local, processes) -> int:
     if args.coordinator or args.num_processes:
         import jax
 
@@ -302,6 +387,8 @@ def _command(args, cfg, directory, resume, check_interrupt) -> int:
         resume=resume,
         progress=not args.no_progress,
         check_interrupt=check_interrupt,
+        others=None if local is None else local.running,
+        processes=processes,
     )
     import jax
 

@@ -16,6 +16,7 @@ with ``multihost_utils.process_allgather``.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -48,6 +49,10 @@ class ChunkResult(NamedTuple):
     draws: dict  # name -> (c,)
     metrics: dict  # name -> (c, k) over the compensators compared
     status: np.ndarray  # (c, k) int8 over the compensators compared, codes of STATUSES
+    envelope: dict | None = None
+    """The recorded runs among these (those with index < ``envelope_runs``): ``"index"``
+    ``(m,)``, ``"time"`` ``(S,)``, and per envelope kind ``error.<kind>`` ``(m, S)`` (decimated
+    estimate error) and ``ok.<kind>`` ``(m,)``; ``None`` when none is recorded."""
 
 
 def run_keys(root_key, index):
@@ -56,22 +61,49 @@ def run_keys(root_key, index):
     return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
 
 
-def paired_run(dist: Distribution, loop: jaxftc.ClosedLoop, root_key, index, kinds=COMPENSATORS):
+def decimation(n_steps: int, samples: int) -> int:
+    """Recording step of an envelope of about ``samples`` samples over ``n_steps``: the
+    largest divisor of ``n_steps`` up to ``n_steps // samples`` (at least 1)."""
+    top = max(n_steps // samples, 1)
+    best = 1
+    for i in range(1, math.isqrt(n_steps) + 1):  # divisors in pairs: O(sqrt(n)), not O(n)
+        if n_steps % i == 0:
+            best = max((best, *(d for d in (i, n_steps // i) if d <= top)))
+    return best
+
+
+def paired_run(
+    dist: Distribution,
+    loop: jaxftc.ClosedLoop,
+    root_key,
+    index,
+    kinds=COMPENSATORS,
+    every: int | None = None,
+):
     """Draw run ``index``'s scenario and run every compensator of ``kinds`` on it with the
     same noise (``loop`` must run the rival estimators among them:
     :meth:`jaxftc.ClosedLoop.with_estimators`).
 
+    Args:
+        every: also record the applied estimate's error every ``every`` samples (static).
+
     Returns:
-        ``(draws, metrics)``; each metric has shape ``(k,)`` over ``kinds``.
+        ``(draws, metrics, record)``; each metric has shape ``(k,)`` over ``kinds``;
+        ``record`` is ``()``, or with ``every`` ``(time (k, S), error (k, S))``.
     """
     k_sample, k_noise = run_keys(root_key, index)
     sampled, draws = sample(dist, loop, k_sample)
     hots = selectors(kinds, loop.params.sample_time.dtype)
 
     def one(hot):
-        return jaxftc.rollout_metrics(sampled.replace(compensator=hot), k_noise)
+        run = sampled.replace(compensator=hot)
+        if every is None:
+            return jaxftc.rollout_metrics(run, k_noise), ()
+        traj, m = jaxftc.rollout(run, k_noise, every=every)
+        return m, (traj.time, traj.estimate - traj.friction)
 
-    return draws, jax.vmap(one)(hots)
+    metrics, record = jax.vmap(one)(hots)
+    return draws, metrics, record
 
 
 def status_codes(metrics) -> jax.Array:
@@ -94,6 +126,12 @@ class Engine:
         chunk_size: requested runs per chunk; rounded up to a multiple of the device count.
         devices: default ``jax.devices()`` (all processes' devices under ``jax.distributed``).
         compensators: the kinds compared on every run (default the paper's four).
+        envelope_runs: runs ``0 .. envelope_runs - 1`` also return the error of the estimate
+            each of :func:`envelope_kinds` applies, decimated to about ``envelope_samples``
+            samples (:attr:`ChunkResult.envelope`): the envelope is recorded in the same pass
+            as the metrics, by the same compiled program (every run of a chunk records; the
+            chunks past the recorded runs drop it). 0: nothing recorded.
+        envelope_samples: see ``envelope_runs``.
     """
 
     def __init__(
@@ -104,6 +142,8 @@ class Engine:
         chunk_size: int,
         devices=None,
         compensators=COMPENSATORS,
+        envelope_runs: int = 0,
+        envelope_samples: int = 200,
     ):
         self.devices = list(jax.devices() if devices is None else devices)
         n_dev = len(self.devices)
@@ -116,13 +156,23 @@ class Engine:
         self.dist = dist
         self.seed = seed
         self._compiled = None
+        kinds = envelope_kinds(self.compensators)
+        self.envelope_kinds = kinds if envelope_runs > 0 else ()
+        self.envelope_runs = envelope_runs if self.envelope_kinds else 0
+        self.envelope_every = decimation(loop.config.n_steps, envelope_samples)
+        every = self.envelope_every if self.envelope_runs else None
+        columns = [self.compensators.index(k) for k in self.envelope_kinds]
 
         def chunk(root_key, indices):
-            draws, metrics = jax.vmap(paired_run, in_axes=(None, None, None, 0, None))(
-                dist, self.loop, root_key, indices, self.compensators
-            )
+            draws, metrics, record = jax.vmap(
+                paired_run, in_axes=(None, None, None, 0, None, None)
+            )(dist, self.loop, root_key, indices, self.compensators, every)
             out = {name: getattr(metrics, name) for name in METRICS}
-            return draws, out, status_codes(metrics)
+            status = status_codes(metrics)
+            if every is None:
+                return draws, out, status, ()
+            time, error = record
+            return draws, out, status, (time[:, 0], error[:, columns])
 
         self._fn = jax.jit(
             chunk, in_shardings=(self.replicated, self.sharded), out_shardings=self.sharded
@@ -146,14 +196,27 @@ class Engine:
         """Runs ``start .. stop - 1`` (``stop - start <= chunk_size``), gathered to NumPy."""
         self.compile()
         key, idx = self._inputs(start)
-        draws, metrics, status = self._compiled(key, idx)
-        draws, metrics, status = _to_host((draws, metrics, status))
+        draws, metrics, status, record = self._compiled(key, idx)
+        recorded = max(min(stop, self.envelope_runs) - start, 0)
+        if not recorded:
+            record = ()  # computed, not gathered
+        draws, metrics, status, record = _to_host((draws, metrics, status, record))
         keep = stop - start
+        env = None
+        if recorded:
+            time, error = record
+            ok = status[:recorded] == STATUSES.index("ok")
+            env = {"index": np.arange(start, start + recorded, dtype=np.int64), "time": time[0]}
+            for j, kind in enumerate(self.envelope_kinds):
+                col = self.compensators.index(kind)
+                env[f"error.{kind}"] = error[:recorded, j]
+                env[f"ok.{kind}"] = ok[:, col]
         return ChunkResult(
             np.arange(start, stop, dtype=np.int64),
             {k: v[:keep] for k, v in draws.items()},
             {k: v[:keep] for k, v in metrics.items()},
             status[:keep],
+            env,
         )
 
 
@@ -185,7 +248,7 @@ def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int, kinds
     """
     kinds = tuple(kinds)
     n = loop.config.n_steps
-    every = max(d for d in range(1, max(n // samples, 1) + 1) if n % d == 0)
+    every = decimation(n, samples)
     loop = loop.with_estimators(kinds).with_config(noise_stream="per_step")
     hots = selectors(kinds, loop.params.sample_time.dtype)
 

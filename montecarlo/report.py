@@ -58,21 +58,21 @@ def _metric(result: ChunkResult, name: str, kinds) -> np.ndarray:
 
 
 def write_csv(path: Path, result: ChunkResult, kinds) -> None:
-    """One row per run: index, sampled values, per compensator every metric and the status."""
+    """One row per run: index, sampled values, per compensator every metric and the status
+    (floats as ``repr``: the shortest text that reads back to the same double)."""
     buf = io.StringIO()
     w = csv.writer(buf)
     draws = list(result.draws)
     header = ["index"] + draws
-    for c in kinds:
+    columns: list[list] = [result.index.astype(np.int64).tolist()]
+    columns += [np.asarray(result.draws[d], np.float64).tolist() for d in draws]
+    names = np.array(STATUSES)
+    for j, c in enumerate(kinds):
         header += [f"{c}.{m}" for m in METRICS] + [f"{c}.status"]
+        columns += [np.asarray(result.metrics[m][:, j], np.float64).tolist() for m in METRICS]
+        columns.append(names[result.status[:, j].astype(np.int64)].tolist())
     w.writerow(header)
-    for r in range(result.index.size):
-        row: list[Any] = [int(result.index[r])]
-        row += [repr(float(result.draws[d][r])) for d in draws]
-        for j in range(len(kinds)):
-            row += [repr(float(result.metrics[m][r, j])) for m in METRICS]
-            row.append(STATUSES[int(result.status[r, j])])
-        w.writerow(row)
+    w.writerows(zip(*columns, strict=True))  # csv writes a float as its repr
     atomic_write_bytes(path, buf.getvalue().encode())
 
 
@@ -176,6 +176,32 @@ def summary(cfg: MonteCarloConfig, result: ChunkResult) -> dict[str, Any]:
     }
 
 
+ECDF_POINTS = 2000
+"""An ECDF is drawn through at most this many of its corners (evenly spaced in rank, the
+first and last included): a figure 660 pixels wide shows no more, and drawing 10,000 steps per
+curve was most of the plots' time."""
+SCATTER_RUNS = 2000
+"""The sensitivity panels scatter the first this many runs; their median line and 25-75 %
+band are over every run."""
+
+
+def ecdf_points(n: int, most: int = ECDF_POINTS) -> np.ndarray:
+    """Ranks (0-based) of the ECDF corners drawn out of ``n``: all, or ``most`` evenly spaced."""
+    if n <= most:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, most)).astype(np.int64))
+
+
+def binned_quantiles(x: np.ndarray, y: np.ndarray, bins: int = 10):
+    """``(centre, q)``: the 25/50/75 % quantiles of ``y`` in ``bins`` equal-count bins of
+    ``x`` (``q`` shape ``(bins, 3)``), at each bin's median ``x``."""
+    order = np.argsort(x, kind="stable")
+    parts = [p for p in np.array_split(order, min(bins, max(x.size, 1))) if p.size]
+    centre = np.array([np.median(x[p]) for p in parts])
+    q = np.array([np.quantile(y[p], [0.25, 0.5, 0.75]) for p in parts]).reshape(-1, 3)
+    return centre, q
+
+
 def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None) -> list[str]:
     """Write the PNG plots; returns their file names."""
     import matplotlib
@@ -210,9 +236,8 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
         for j, c in enumerate(kinds):
             x = np.sort(values[result.status[:, j] == OK, j])
             if x.size:
-                ax.step(
-                    x, np.arange(1, x.size + 1) / x.size, where="post", color=colors[c], label=c
-                )
+                keep = ecdf_points(x.size)
+                ax.step(x[keep], (keep + 1) / x.size, where="post", color=colors[c], label=c)
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of runs")
         ax.set_title(f"{plant.title}: ECDF over {result.index.size} runs")
@@ -229,14 +254,23 @@ def plots(directory: Path, cfg: MonteCarloConfig, result: ChunkResult, env=None)
         rows = -(-len(names) // cols)
         fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
         for ax, name in zip(axes.flat, names, strict=False):
-            ax.scatter(result.draws[name][both], diff[both], s=3, alpha=0.4)
+            x, y = result.draws[name][both], diff[both]
+            shown = slice(0, SCATTER_RUNS)
+            ax.scatter(x[shown], y[shown], s=3, alpha=0.4, lw=0)
+            centre, q = binned_quantiles(x, y)
+            ax.plot(centre, q[:, 1], "k-", lw=1.2)
+            ax.fill_between(centre, q[:, 0], q[:, 2], color="k", alpha=0.15, lw=0)
             ax.axhline(0, color="k", lw=0.8)
             rel = cfg.distribution[name].relative
             ax.set_xlabel(f"{name} ({'x nominal' if rel else 'value'})")
             ax.set_ylabel(f"nlga - model tracking RMSE ({y_unit})")
         for ax in list(axes.flat)[len(names) :]:
             ax.axis("off")
-        fig.suptitle("Sensitivity: paired difference against each sampled parameter")
+        fig.suptitle(
+            "Sensitivity: paired difference against each sampled parameter "
+            f"(points: first {min(SCATTER_RUNS, int(both.sum()))} runs; line, band: median, "
+            "25-75 % in 10 equal-count bins of all)"
+        )
         fig.tight_layout()
         save(fig, "sensitivity.png")
 

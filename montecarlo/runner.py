@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -17,35 +16,25 @@ from jaxftc.provenance import record, write_json
 
 from . import report, store
 from .config import MonteCarloConfig
-from .engine import METRICS, Engine, envelope, envelope_kinds
+from .engine import METRICS, Engine, decimation, envelope_kinds
 
 MAX_RUNS = 2**32
 """Runs of one Monte Carlo: run indices are 32-bit (``fold_in(root_key, i)``, uint32)."""
 
 
-def envelope_every(n_steps: int, samples: int) -> int:
-    """The envelope's decimation: the largest divisor of ``n_steps`` up to
-    ``n_steps // samples`` (as :func:`montecarlo.engine.envelope`)."""
-    top = max(n_steps // samples, 1)
-    best = 1
-    for i in range(1, math.isqrt(n_steps) + 1):  # divisors in pairs: O(sqrt(n)), not O(n)
-        if n_steps % i == 0:
-            best = max(best, *(d for d in (i, n_steps // i) if d <= top), 1)
-    return best
-
-
-def check_resources(cfg: MonteCarloConfig, n_devices: int = 1) -> None:
+def check_resources(cfg: MonteCarloConfig, n_devices: int = 1, processes: int = 1) -> None:
     """Refuse, before anything is compiled, a Monte Carlo that cannot fit in memory.
 
     Estimates, in the order they are held: every run's results (draws, metrics, statuses;
-    kept per chunk and concatenated), one chunk's working memory (``chunk_size`` runs of every
-    compensator, unrecorded), and the envelope's recorded runs (decimated trajectories).
+    kept per chunk and concatenated), and each process's chunk in flight: ``chunk_size`` runs
+    of every compensator, unrecorded, plus the envelope's decimated recording of them (the
+    recording is part of every chunk's program).
 
     Raises:
         ScenarioError: one line saying how much is needed and which option lowers it.
     """
     from jaxftc import ScenarioError
-    from jaxftc.commandline import batch_bytes, check_memory, trajectory_bytes
+    from jaxftc.commandline import batch_bytes, check_memory
 
     s, n = cfg.scenario, cfg.runs
     chunk = -(-cfg.chunk_size // n_devices) * n_devices
@@ -53,26 +42,34 @@ def check_resources(cfg: MonteCarloConfig, n_devices: int = 1) -> None:
     per_run = 8 * (1 + len(cfg.distribution.to_dict()) + (len(METRICS) + 1) * k)
     results = 3 * n * per_run  # chunks, their concatenation, the CSV's columns
     check_memory(results, f"the results of {n} runs", "lower --runs (montecarlo.runs)")
-    working = results + batch_bytes(s, chunk * k)
+    working = results + processes * batch_bytes(s, chunk * k)
     check_memory(
         working,
         f"a chunk of {chunk} runs of {s.n_steps:.3g} samples",
         "lower --chunk-size or montecarlo.duration",
     )
-    runs = min(cfg.envelope_runs, n)
-    if runs:
-        kept = -(-s.n_steps // envelope_every(s.n_steps, cfg.envelope_samples))
-        loops = runs * len(envelope_kinds(cfg.compensators))
+    if min(cfg.envelope_runs, n) and envelope_kinds(cfg.compensators):
+        kept = -(-s.n_steps // decimation(s.n_steps, cfg.envelope_samples))
+        itemsize = 8 if cfg.dtype == "float64" else 4
+        # time, estimate and friction per kept sample, for every loop of the chunk
+        recorded = processes * chunk * k * kept * 3 * itemsize
         check_memory(
-            results + trajectory_bytes(s, samples=kept, loops=loops) + batch_bytes(s, loops),
-            f"the envelope ({runs} runs recorded at {kept} samples)",
-            "lower montecarlo.envelope_runs or montecarlo.envelope_samples",
+            working + recorded,
+            f"the envelope (each chunk's runs recorded at {kept} samples)",
+            "lower montecarlo.envelope_samples (or montecarlo.envelope_runs = 0)",
         )
     if n + chunk > MAX_RUNS:
         raise ScenarioError(
             f"montecarlo.runs = {n} with chunk_size = {chunk}: more run indices than a Monte "
             f"Carlo has ({MAX_RUNS}: they are 32-bit); lower --runs or --chunk-size"
         )
+
+
+def layout_text(processes: int, devices: int) -> str:
+    """The process layout in words, as the first progress line and ``run.json`` say it."""
+    if processes > 1:
+        return f"{processes} processes pinned to one core each, 1 XLA device each"
+    return f"1 process, {devices} XLA device{'s' if devices > 1 else ''}"
 
 
 def run(
@@ -82,6 +79,8 @@ def run(
     progress: bool = True,
     max_chunks: int | None = None,
     check_interrupt: Callable[[], None] | None = None,
+    others: Callable[[], bool] | None = None,
+    processes: int = 1,
 ) -> dict[str, Any]:
     """Compute (or complete) a Monte Carlo in ``directory``.
 
@@ -91,10 +90,16 @@ def run(
         resume: the directory must already hold this configuration.
         progress: tqdm progress bar on stderr (runs/s and ETA).
         max_chunks: stop after computing this many new chunks (tests of interruption).
-        check_interrupt: called between stages (after each saved chunk, before the envelope,
-            between the output files), where stopping is safe: no computation is in flight
-            and what is finished is on disk. It raises (``KeyboardInterrupt``) to stop
+        check_interrupt: called between stages (after each saved chunk, between the output
+            files), where stopping is safe: no computation is in flight and what is finished
+            is on disk. It raises (``KeyboardInterrupt``) to stop
             (:class:`jaxftc.commandline.SafeInterrupts`).
+        others: in one process of several on this machine that share the chunks
+            (:func:`work`): ``True`` while the others still compute. This process claims
+            chunks like them, then waits for them, computes any chunk a process left
+            unfinished, and writes the outputs from the chunks on disk.
+        processes: how many processes share the chunks (for the progress line and
+            ``run.json``).
 
     Returns:
         The summary (also in ``summary.json``), or ``{"complete": False, ...}`` when stopped
@@ -106,79 +111,116 @@ def run(
     if main:
         store.claim(directory, cfg, resume)
     t_start = time.perf_counter()
-    # Under jax.distributed, build's own small computations (LQR, design checks) stay local.
-    with jax.default_device(jax.local_devices()[0]):
-        loop = jaxftc.build(cfg.scenario)
-        for kind in cfg.compensators:
-            if kind in estimators.names():
-                estimators.check_channel(kind, loop.config.plant, loop.params.nominal)
-    engine = Engine(loop, cfg.distribution, cfg.seed, cfg.chunk_size, compensators=cfg.compensators)
+    loop, engine = _engine(cfg)
     c, n = engine.chunk_size, cfg.runs
     n_chunks = -(-n // c)
-    results, missing = [], []
+    bounds = [(k * c, min((k + 1) * c, n)) for k in range(n_chunks)]
+    results, missing = {}, []
     for k in range(n_chunks):
-        got = store.load_chunk(directory, k, k * c, min((k + 1) * c, n))
-        (results.append(got) if got is not None else missing.append(k))
+        got = store.load_chunk(directory, k, *bounds[k])
+        if got is not None:
+            results[k] = got
+        else:
+            missing.append(k)
     check()
+    layout = layout_text(processes, len(engine.devices))
+    if progress and main:
+        print(
+            f"montecarlo: {n} runs x {len(cfg.compensators)} compensators, {layout} -> {directory}",
+            file=sys.stderr,
+            flush=True,
+        )
     t0 = time.perf_counter()
     engine.compile() if missing else None
     compile_s = time.perf_counter() - t0
     check()
-    done_before = sum(r.index.size for r in results)
+    done_before = sum(r.index.size for r in results.values())
     bar = None
     if progress and main:
         from tqdm import tqdm
 
         bar = tqdm(total=n, initial=done_before, unit="run", file=sys.stderr, smoothing=0.1)
-        bar.set_postfix_str(f"compile {compile_s:.1f}s, {len(engine.devices)} devices")
+        bar.set_postfix_str(f"compile {compile_s:.1f}s")
+    shared = jax.process_count() == 1  # chunks claimed through files: other processes may share
+
+    def on_disk() -> int:
+        return sum(
+            b - a for k, (a, b) in enumerate(bounds) if store.chunk_path(directory, k).exists()
+        )
+
+    def show():
+        if bar is not None:
+            bar.update(max((on_disk() if shared else done_runs()) - bar.n, 0))
+
+    def done_runs() -> int:
+        return sum(r.index.size for r in results.values())
+
+    if main and missing:
+        _preload_tail()
     t1 = time.perf_counter()
     computed = 0
     try:
         for k in missing:
             if max_chunks is not None and computed >= max_chunks:
                 break
-            start, stop = k * c, min((k + 1) * c, n)
-            res = engine.run_chunk(start, stop)
+            if shared and not store.claim_chunk(directory, k):
+                continue
+            res = engine.run_chunk(*bounds[k])
             if main:
                 store.save_chunk(directory, k, res)
-            results.append(res)
+            results[k] = res
             computed += 1
-            if bar is not None:
-                bar.update(stop - start)
+            show()
             check()
+        if max_chunks is None or computed < max_chunks:
+            while others is not None and others():
+                show()
+                check()
+                time.sleep(0.05)
+            # Chunks other processes saved, and any that one claimed and did not finish (or
+            # a stale file of another chunk size): read, or computed here.
+            for k in range(n_chunks):
+                if k in results:
+                    continue
+                got = store.load_chunk(directory, k, *bounds[k]) if shared else None
+                if got is None:
+                    got = engine.run_chunk(*bounds[k])
+                    if main:
+                        store.save_chunk(directory, k, got)
+                    computed += 1
+                results[k] = got
+                show()
+                check()
     finally:
         if bar is not None:
             bar.close()
     compute_s = time.perf_counter() - t1
-    new_runs = sum(r.index.size for r in results) - done_before
+    new_runs = done_runs() - done_before
     if len(results) < n_chunks:
         return {"complete": False, "chunks_done": len(results), "chunks": n_chunks}
     t_tail = time.perf_counter()
-    kinds = envelope_kinds(cfg.compensators)
     if progress and main:
-        after = ["statistics"]
-        if cfg.envelope_runs > 0 and kinds:
-            after.append(f"the envelope ({min(cfg.envelope_runs, n)} runs recorded)")
-        after.append("runs.csv, summary.json and the plots")
-        print(f"montecarlo: now {', '.join(after)} -> {directory}", file=sys.stderr, flush=True)
-    result = store.concatenate(results)
-    summary = report.summary(cfg, result)
-    env = None
-    if cfg.envelope_runs > 0 and kinds:
-        env = envelope(
-            loop,
-            cfg.distribution,
-            cfg.seed,
-            min(cfg.envelope_runs, n),
-            cfg.envelope_samples,
-            kinds,
+        print(
+            f"montecarlo: chunks done in {compute_s:.1f} s; now the statistics, runs.csv, "
+            f"summary.json and the plots -> {directory}",
+            file=sys.stderr,
+            flush=True,
         )
+    tail = {}
+    result = store.concatenate(list(results.values()))
+    summary = report.summary(cfg, result)
+    env = _envelope(result, engine)
+    tail["statistics_s"] = time.perf_counter() - t_tail
     check()
     if main:
+        t = time.perf_counter()
         report.write_csv(directory / "runs.csv", result, cfg.compensators)
         write_json(directory / "summary.json", summary)
+        tail["files_s"] = time.perf_counter() - t
         check()
+        t = time.perf_counter()
         plots = report.plots(directory, cfg, result, env)
+        tail["plots_s"] = time.perf_counter() - t
         check()
         write_json(
             directory / "run.json",
@@ -187,15 +229,18 @@ def run(
                 seed=cfg.seed,
                 montecarlo=cfg.to_dict()["montecarlo"],
                 dtype=cfg.dtype,
+                layout=layout,
                 devices=[str(d) for d in engine.devices],
-                processes=jax.process_count(),
+                processes=jax.process_count() if jax.process_count() > 1 else processes,
                 chunk_size=c,
                 chunks=n_chunks,
                 resumed_chunks=n_chunks - len(missing),
+                chunks_computed_here=computed,
                 compile_s=compile_s,
                 compute_s=compute_s,
                 wall_s=time.perf_counter() - t_start,
                 after_chunks_s=time.perf_counter() - t_tail,
+                after_chunks=tail,
                 runs_computed=new_runs,
                 runs_per_s=new_runs / compute_s if compute_s > 0 else None,
                 closed_loop_steps_per_s=(
@@ -207,3 +252,80 @@ def run(
             ),
         )
     return summary
+
+
+def _preload_tail() -> None:
+    """Import what the outputs need (SciPy's statistics, matplotlib) in a thread while the
+    chunks compute: the main thread waits in XLA with the GIL released, and the imports
+    (seconds) then leave the time after the last chunk."""
+    import threading
+
+    def load():
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot  # noqa: F401
+            import scipy.stats  # noqa: F401
+        except Exception:  # imported again, with its error, where it is used
+            pass
+
+    threading.Thread(target=load, name="jaxftc-preload", daemon=True).start()
+
+
+def _engine(cfg: MonteCarloConfig) -> tuple[jaxftc.ClosedLoop, Engine]:
+    # Under jax.distributed, build's own small computations (LQR, design checks) stay local.
+    with jax.default_device(jax.local_devices()[0]):
+        loop = jaxftc.build(cfg.scenario)
+        for kind in cfg.compensators:
+            if kind in estimators.names():
+                estimators.check_channel(kind, loop.config.plant, loop.params.nominal)
+    engine = Engine(
+        loop,
+        cfg.distribution,
+        cfg.seed,
+        cfg.chunk_size,
+        compensators=cfg.compensators,
+        envelope_runs=min(cfg.envelope_runs, cfg.runs),
+        envelope_samples=cfg.envelope_samples,
+    )
+    return loop, engine
+
+
+def _envelope(result, engine: Engine):
+    """``(time, error, ok)`` for :func:`report.plots` from the recorded runs, or ``None``."""
+    env = result.envelope
+    if env is None or not engine.envelope_kinds:
+        return None
+    kinds = engine.envelope_kinds
+    return (
+        env["time"],
+        {k: env[f"error.{k}"] for k in kinds},
+        {k: env[f"ok.{k}"].astype(bool) for k in kinds},
+    )
+
+
+def work(
+    cfg: MonteCarloConfig,
+    directory: str | Path,
+    check_interrupt: Callable[[], None] | None = None,
+) -> int:
+    """Compute chunks of the Monte Carlo in ``directory`` that no other process has claimed,
+    until none is left (one of the processes :func:`run` shares the chunks with).
+
+    Returns:
+        How many chunks this process computed.
+    """
+    directory = Path(directory)
+    check = check_interrupt or (lambda: None)
+    _, engine = _engine(cfg)
+    c, n = engine.chunk_size, cfg.runs
+    computed = 0
+    for k in range(-(-n // c)):
+        if store.chunk_path(directory, k).exists() or not store.claim_chunk(directory, k):
+            continue
+        engine.compile()
+        store.save_chunk(directory, k, engine.run_chunk(k * c, min((k + 1) * c, n)))
+        computed += 1
+        check()
+    return computed

@@ -4,6 +4,8 @@ Layout of ``DIR``::
 
     config.toml          the resolved configuration (``--config DIR/config.toml`` re-runs it)
     chunks/c000012.npz   runs [12 C, 13 C) of chunk size C: indices, draws, metrics, statuses
+                         (and the envelope's recorded runs among them)
+    chunks/c000012.claim while a process computes chunk 12 (processes share the chunks)
     runs.csv, summary.json, run.json, *.png   written when every chunk is there
 
 A directory is *ours* when it is empty or holds a ``config.toml`` equal to the requested
@@ -13,6 +15,7 @@ configuration; anything else is refused (never overwritten).
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -62,14 +65,40 @@ def chunk_path(directory: Path, k: int) -> Path:
     return Path(directory) / "chunks" / f"c{k:06d}.npz"
 
 
+def claim_chunk(directory: Path, k: int) -> bool:
+    """Claim chunk ``k`` for this process: ``True`` when no other process has (its claim file
+    is created atomically, ``O_EXCL``) and the chunk is not already on disk."""
+    path = chunk_path(directory, k).with_suffix(".claim")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+    except FileExistsError:
+        return False
+    return not chunk_path(directory, k).exists()
+
+
+def clear_claims(directory: Path) -> None:
+    """Remove every claim (those an interrupted run left): before the processes start."""
+    for path in (Path(directory) / "chunks").glob("c*.claim"):
+        path.unlink(missing_ok=True)
+
+
+def chunks_done(directory: Path) -> int:
+    """How many chunk files are on disk (progress of the processes that share them)."""
+    return sum(1 for _ in (Path(directory) / "chunks").glob("c*.npz"))
+
+
 def save_chunk(directory: Path, k: int, result: ChunkResult) -> None:
-    """Write chunk ``k`` atomically (readers see all of it or none of it)."""
+    """Write chunk ``k`` atomically (readers see all of it or none of it), then drop its
+    claim (after the write: a process that finds no claim finds the chunk)."""
     arrays = {"index": result.index, "status": result.status}
     arrays.update({f"draw.{n}": v for n, v in result.draws.items()})
     arrays.update({f"metric.{n}": v for n, v in result.metrics.items()})
+    arrays.update({f"envelope.{n}": v for n, v in (result.envelope or {}).items()})
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(chunk_path(directory, k), buf.getvalue())
+    chunk_path(directory, k).with_suffix(".claim").unlink(missing_ok=True)
 
 
 def load_chunk(directory: Path, k: int, start: int, stop: int) -> ChunkResult | None:
@@ -81,20 +110,28 @@ def load_chunk(directory: Path, k: int, start: int, stop: int) -> ChunkResult | 
         index = z["index"]
         if not np.array_equal(index, np.arange(start, stop)):
             return None
+        env = {n[9:]: z[n] for n in z.files if n.startswith("envelope.")}
         return ChunkResult(
             index,
             {n[5:]: z[n] for n in z.files if n.startswith("draw.")},
             {n[7:]: z[n] for n in z.files if n.startswith("metric.")},
             z["status"],
+            env or None,
         )
 
 
 def concatenate(results: list[ChunkResult]) -> ChunkResult:
-    """All chunks as one result, in run order."""
+    """All chunks as one result, in run order (the envelope's recorded runs too)."""
     results = sorted(results, key=lambda r: int(r.index[0]))
+    parts = [r.envelope for r in results if r.envelope is not None]
+    env = None
+    if parts:
+        env = {n: np.concatenate([e[n] for e in parts]) for n in parts[0] if n != "time"}
+        env["time"] = parts[0]["time"]
     return ChunkResult(
         np.concatenate([r.index for r in results]),
         {n: np.concatenate([r.draws[n] for r in results]) for n in results[0].draws},
         {n: np.concatenate([r.metrics[n] for r in results]) for n in results[0].metrics},
         np.concatenate([r.status for r in results]),
+        env,
     )

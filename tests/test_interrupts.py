@@ -84,8 +84,24 @@ def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_p
     saved = sorted(p.name for p in chunks.iterdir())
     assert 1 <= len(saved) < 50 and all(n.endswith(".npz") for n in saved), saved
     assert not (out / "summary.json").exists()
+    # The default layout's other process (one per core) stopped with the first one.
+    assert _processes_of(out) == [], _processes_of(out)
     _resume(out)
     assert len(list(chunks.glob("c*.npz"))) == 50
+
+
+def _processes_of(out: Path) -> list[int]:
+    """Live processes whose command line names ``out`` (the run's local processes)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if str(out).encode() in argv and b"--worker" in argv:
+                found.append(int(entry.name))
+    return found
 
 
 def test_montecarlo_interrupted_in_the_tail_after_100_percent_resumes(tmp_path):

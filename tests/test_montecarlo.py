@@ -255,38 +255,16 @@ def test_per_step_noise_stream_statistics():
         loop.with_config(noise_stream="pink")
 
 
-def test_local_process_command_line_carries_every_run_option():
+def test_local_process_command_line_is_the_stored_run():
     from jaxftc.commandline import ArgumentParser
 
     parser = ArgumentParser(prog="montecarlo")
     cli.add_arguments(parser)
-    argv = [
-        "--config",
-        "a.toml",
-        "--set",
-        "montecarlo.duration=0.5",
-        "--set",
-        "noise.state_std=[0, 0, 0, 0]",
-        "--runs",
-        "7",
-        "--chunk-size",
-        "3",
-        "--seed",
-        "11",
-        "--dtype",
-        "float32",
-        "--out",
-        "d",
-        "--json",
-        "--local-processes",
-        "2",
-    ]
-    args = parser.parse_args(argv)
-    child = cli.child_argv(args, "127.0.0.1:1234", 2, 1)
+    child = cli.worker_argv("some/dir", 3)
     assert child[:3] == [sys.executable, "-m", "montecarlo"]
     again = parser.parse_args(child[3:])
-    for name in ("config", "overrides", "runs", "chunk_size", "seed", "dtype", "out", "resume"):
-        assert getattr(again, name) == getattr(args, name), name
-    # The child is one of the processes, quiet, and does not start processes of its own.
-    assert (again.coordinator, again.num_processes, again.process_id) == ("127.0.0.1:1234", 2, 1)
-    assert again.no_progress and not again.json and again.local_processes is None
+    # It reads the configuration the first process stored, quietly, as worker 3, and starts
+    # no processes of its own.
+    assert again.resume == "some/dir" and again.worker == 3 and again.no_progress
+    assert not again.json and again.local_processes is None and again.coordinator is None
+    assert not (again.config or again.overrides or again.runs or again.out)

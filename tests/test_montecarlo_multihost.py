@@ -1,6 +1,7 @@
-"""Multi-host Monte Carlo through jax.distributed: two local processes, one CPU device each,
-give the same per-run results as one process (smoke test of the documented multi-host path),
-started by hand or by ``--local-processes``."""
+"""The process layouts give the same per-run results as one process: the default one pinned
+process per core sharing the chunks (bit for bit, float64 and float32: every process runs the
+same one-device program), and the documented multi-host path through jax.distributed (two
+local processes started by hand, one CPU device each; float64 to 1e-12)."""
 
 import csv
 import json
@@ -22,11 +23,12 @@ ARGS = [
     "--set",
     "montecarlo.duration=0.5",
     "--set",
-    "montecarlo.envelope_runs=0",  # runs.csv is compared; the envelope would be one more compile
-    "--dtype",
-    "float64",
+    "montecarlo.envelope_runs=5",  # recorded in chunk 0 (4 runs) and chunk 1 (1 run)
+    "--set",
+    "montecarlo.envelope_samples=10",
     "--no-progress",
 ]
+F64 = ["--dtype", "float64"]
 
 
 def _free_port():
@@ -40,7 +42,7 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def _assert_same_runs(a, b):
+def _assert_same_runs(a, b, rtol=1e-12):
     assert len(a) == len(b) == 6
     for ra, rb in zip(a, b, strict=True):
         assert ra.keys() == rb.keys()
@@ -50,47 +52,95 @@ def _assert_same_runs(a, b):
             except ValueError:
                 assert ra[key] == rb[key], key
                 continue
-            np.testing.assert_allclose(x, y, rtol=1e-12, atol=0, err_msg=key)
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=0, err_msg=key)
 
 
-@pytest.fixture(scope="module")
-def single_rows(tmp_path_factory):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    single = tmp_path_factory.mktemp("single")
+def _envelope(out):
+    """The recorded runs' arrays, from the chunk files."""
+    found = {}
+    for path in sorted((out / "chunks").glob("c*.npz")):
+        with np.load(path) as z:
+            for name in z.files:
+                if name.startswith("envelope.") and name != "envelope.time":
+                    found.setdefault(name, []).append(z[name])
+    return {k: np.concatenate(v) for k, v in found.items()}
+
+
+def _env():
+    return {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+
+
+def _run(argv, out):
     done = subprocess.run(
-        [sys.executable, *ARGS, "--out", str(single)],
-        env=env,
+        [sys.executable, *ARGS, *argv, "--out", str(out)],
+        env=_env(),
         capture_output=True,
         text=True,
         timeout=300,
     )
     assert done.returncode == 0, done.stderr
-    return _rows(single / "runs.csv")
+    return done
+
+
+_SINGLE = {}
+
+
+def _single(dtype, tmp_path_factory):
+    """One process (``--local-processes 1``): the reference layout, run once per dtype."""
+    if dtype not in _SINGLE:
+        out = tmp_path_factory.mktemp(f"single_{dtype}")
+        _run(["--dtype", dtype, "--local-processes", "1"], out)
+        run = json.loads((out / "run.json").read_text())
+        assert run["processes"] == 1 and run["layout"] == "1 process, 1 XLA device"
+        _SINGLE[dtype] = out
+    return _SINGLE[dtype]
+
+
+@pytest.fixture(params=["float64", "float32"])
+def single(request, tmp_path_factory):
+    return request.param, _single(request.param, tmp_path_factory)
+
+
+@pytest.fixture
+def single_rows(tmp_path_factory):
+    return _rows(_single("float64", tmp_path_factory) / "runs.csv")
 
 
 @pytest.mark.slow
-def test_local_processes_match_one(tmp_path, single_rows):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    out = tmp_path / "local"
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the default layout needs 2 cores")
+def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
+    dtype, one = single
+    out = tmp_path / "default"
+    _run(["--dtype", dtype], out)  # no layout option: one pinned process per core
+    run = json.loads((out / "run.json").read_text())
+    cores = len(os.sched_getaffinity(0))
+    assert run["processes"] == 2 == min(cores, 2)  # 2 chunks: no more processes than that
+    assert run["layout"] == "2 processes pinned to one core each, 1 XLA device each"
+    assert run["chunks_computed_here"] <= 2
+    # Bit for bit, in either dtype: the same one-device program ran the runs.
+    assert _rows(out / "runs.csv") == _rows(one / "runs.csv")
+    got, want = _envelope(out), _envelope(one)
+    assert got.keys() == want.keys() and got
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_one_core_refuses_two_local_processes(tmp_path):
+    cores = len(os.sched_getaffinity(0))
     done = subprocess.run(
-        [sys.executable, *ARGS, "--out", str(out), "--local-processes", "2"],
-        env=env,
+        [sys.executable, *ARGS, "--out", str(tmp_path / "x"), "--local-processes", str(cores + 1)],
+        env=_env(),
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=120,
     )
-    if len(os.sched_getaffinity(0)) < 2:  # one core: refused, one line, exit 2
-        assert done.returncode == 2 and "--local-processes" in done.stderr, done.stderr
-        return
-    assert done.returncode == 0, done.stderr
-    run = json.loads((out / "run.json").read_text())
-    assert run["processes"] == 2 and len(run["devices"]) == 2
-    _assert_same_runs(_rows(out / "runs.csv"), single_rows)
+    assert done.returncode == 2 and "--local-processes" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
 def test_two_processes_match_one(tmp_path, single_rows):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = _env()
     port = _free_port()
     multi = tmp_path / "multi"
     procs = [
@@ -106,6 +156,7 @@ def test_two_processes_match_one(tmp_path, single_rows):
                 "2",
                 "--process-id",
                 str(i),
+                *F64,
             ],
             env=env,
             stdout=subprocess.PIPE,
