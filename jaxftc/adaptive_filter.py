@@ -18,11 +18,14 @@ logistic ``P`` equation has a closed form, and ``fhat`` is linear in itself with
 gradient-based tuning can explore large gains without the filter blowing up.
 
 The component is an optax-style pair of pure functions, :func:`init` and :func:`update`, over a
-:class:`FilterState`; :func:`run` applies it to a recorded stream.
+:class:`FilterState`; :func:`run` applies it to a recorded stream and :func:`run_batch` to many
+streams at once (the fast path on CPU: time-major, a lean loop state, a cheaper but equally
+accurate ``(1 - exp(-z)) / z``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -100,6 +103,26 @@ def _one_minus_exp_over(z: Array) -> Array:
     return jnp.where(small, 1.0 - 0.5 * z + z * z / 6.0, -jnp.expm1(-safe) / safe)
 
 
+def _one_minus_exp_over_fast(z: Array) -> Array:
+    """``(1 - exp(-z)) / z`` for ``z >= 0``, to within a few ulp of :func:`_one_minus_exp_over`
+    at about half its cost on CPU (XLA's vectorised ``expm1`` costs about two ``exp``).
+
+    Below ``1e-4`` the same three-term series; on ``[1e-4, 1/2)`` its Taylor polynomial, of the
+    degree that makes the truncation error below one ulp of the dtype (``0.5^(d+1) / (d+2)!``:
+    7 in float32, 13 in float64); from ``1/2`` on ``(1 - exp(-z)) / z``, where ``1 - exp(-z)``
+    cancels at most ~1.3 bits.
+    """
+    degree = 7 if jnp.finfo(z.dtype).bits <= 32 else 13
+    series = z < 1e-4
+    taylor = z < 0.5
+    poly = jnp.full_like(z, (-1.0) ** degree / math.factorial(degree + 1))
+    for k in range(degree - 1, -1, -1):
+        poly = poly * z + (-1.0) ** k / math.factorial(k + 1)
+    safe = jnp.where(taylor, 1.0, z)
+    tail = (1.0 - jnp.exp(-safe)) / safe
+    return jnp.where(series, 1.0 - 0.5 * z + z * z / 6.0, jnp.where(taylor, poly, tail))
+
+
 def update(
     state: FilterState, output: Array, m1: Array, m2: Array, coeffs: FilterCoefficients
 ) -> FilterState:
@@ -173,4 +196,101 @@ def run(
         return update(s, y, a, b, coeffs), friction_estimate(s)
 
     final, estimates = jax.lax.scan(step, state, (output, m1, m2))
+    return estimates, final
+
+
+def _step_started(
+    carry: tuple[Array, ...],
+    output: Array,
+    m1: Array,
+    m2: Array,
+    last: tuple[Array, Array, Array],
+    coeffs: FilterCoefficients,
+) -> tuple[Array, ...]:
+    """:func:`update` after the first sample (``started = 1``), on the lean state
+    ``(m1f, m2f, yf, P, fhat)``; ``last`` is the previous sample's ``(y, M1, M2)``.
+
+    The same expressions as :func:`update` (``go * x`` with ``go = 1`` is exact), except
+    ``(1 - exp(-z)) / z`` by :func:`_one_minus_exp_over_fast`."""
+    c = coeffs
+    m1f, m2f, yf, cov, fhat = carry
+    last_output, last_m1, last_m2 = last
+    m1f = m1f + ((c.decay - 1.0) * m1f + c.gain * last_m1)
+    m2f = m2f + ((c.decay - 1.0) * m2f + c.gain * last_m2)
+    yf = yf + ((c.decay - 1.0) * yf + c.gain * last_output + c.ramp_gain * (output - last_output))
+    n2 = 1.0 + m1f**2
+    eps = (output - m1f * fhat - m2f - c.bandwidth * yf) / n2
+    rate = cov * m1f**2 / n2
+    fhat_next = fhat + c.sample_time * _one_minus_exp_over_fast(rate * c.sample_time) * (
+        cov * eps * m1f
+    )
+    cov_next = cov * c.growth / (1.0 + (m1f**2 / n2) * cov * c.growth_integral)
+    cov_next = jnp.minimum(cov_next, c.max_covariance)
+    return m1f, m2f, yf, cov_next, fhat_next
+
+
+def run_batch(
+    params: FilterParams,
+    output: Array,
+    m1: Array,
+    m2: Array,
+    sample_time: float | Array,
+    state: FilterState | None = None,
+) -> tuple[Array, FilterState]:
+    """Run the filter over a batch of recorded streams at once: the fast path on CPU.
+
+    The same filter as ``jax.vmap(run, in_axes=(None, 1, 1, 1, None), out_axes=(1, 0))``, to
+    rounding (a few ulp per sample; float64 estimates agree to ~1e-15 relative), but laid out
+    for XLA:CPU: the loop runs over time with the batch as the vector of each step (a row of a
+    time-major array is contiguous), its state is the five filter quantities only (the last
+    sample's inputs are read back from the arrays, the ``started`` flag is resolved by
+    running the first sample on its own), and ``(1 - exp(-z)) / z`` avoids ``expm1``
+    (:func:`_one_minus_exp_over_fast`). About 1.5-3x ``vmap(run)`` on one device; shard the
+    batch axis over devices (``jax.sharding``) to use several cores: the streams are
+    independent, so no data moves between devices.
+
+    Composes with ``jit``, ``vmap`` (over an extra leading axis) and ``grad``.
+
+    Args:
+        params: filter gains; scalars, or arrays of shape ``(batch,)`` (one per stream).
+        output, m1, m2: streams of ``y``, ``M1``, ``M2``, time-major, shape
+            ``(n_samples, batch)``.
+        sample_time: ``T``, s.
+        state: initial state, leaves of shape ``()`` or ``(batch,)``; default :func:`init`.
+
+    Returns:
+        ``(friction_estimates, final_state)``: the estimate before each sample's update,
+        shape ``(n_samples, batch)``; the state after the last sample, leaves ``(batch,)``.
+    """
+    output, m1, m2 = jnp.asarray(output), jnp.asarray(m1), jnp.asarray(m2)
+    if output.ndim != 2 or m1.shape != output.shape or m2.shape != output.shape:
+        raise ValueError(
+            "run_batch: output, m1 and m2 must share one shape (n_samples, batch); got "
+            f"{output.shape}, {m1.shape}, {m2.shape}"
+        )
+    n, batch = output.shape
+    dtype = output.dtype
+    coeffs = discretize(params, jnp.asarray(sample_time, dtype))
+    state = init(params) if state is None else state
+    # Typed like a sample of the input (varying over the mesh axes it varies over, inside
+    # shard_map): the loop's carry must enter with the type its body gives it. Exact: a select.
+    lanes = jnp.ones((batch,), bool)
+    state = jax.tree.map(lambda v: jnp.where(lanes, jnp.asarray(v, dtype), output[0]), state)
+    if n == 0:
+        state = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (batch,)), state)
+        return jnp.zeros((0, batch), dtype), state
+    first = friction_estimate(state)
+    after_first = update(state, output[0], m1[0], m2[0], coeffs)
+    carry = tuple(after_first[:5])
+
+    def body(k, loop):
+        carry, estimates = loop
+        estimates = jax.lax.dynamic_update_index_in_dim(estimates, -carry[4], k, 0)
+        now = [jax.lax.dynamic_index_in_dim(a, k, 0, keepdims=False) for a in (output, m1, m2)]
+        last = [jax.lax.dynamic_index_in_dim(a, k - 1, 0, keepdims=False) for a in (output, m1, m2)]
+        return _step_started(carry, *now, tuple(last), coeffs), estimates
+
+    estimates = jnp.zeros_like(output).at[0].set(first)
+    carry, estimates = jax.lax.fori_loop(1, n, body, (carry, estimates))
+    final = FilterState(*carry, m1[-1], m2[-1], output[-1], jnp.ones((batch,), dtype))
     return estimates, final
