@@ -1,14 +1,17 @@
 """Closed-loop throughput: run-steps/s of the full jaxftc rollout against batch size and device
 count, against a NumPy batched RK4 of the same loop and against python-control.
 
-    python benchmarks/closed_loop_throughput.py [--quick] [--json FILE] [--out DIR]
+    python benchmarks/closed_loop_throughput.py [--quick] [--noise-stream S] [--json FILE]
+        [--out DIR]
 
 One run-step is one sample (1 ms) of one closed-loop run: measurement with noise, LQR, NLGA
 filter, compensation, one RK4 step of the plant with the input and pivot torque held.
 
 - jaxftc: ``jax.vmap(jaxftc.rollout_metrics, in_axes=(None, 0))(loop, keys)``, compiled once
   per shape; on one XLA CPU device, and with the keys sharded over all devices
-  (``NamedSharding`` over a 1-D mesh). It draws its own noise (threefry) inside.
+  (``NamedSharding`` over a 1-D mesh). It draws its own noise inside: ``--noise-stream``
+  (``LoopConfig.noise_stream``, default ``per_step``: threefry; ``counter``: the cheaper
+  counter-based stream of ``jaxftc.noise``).
 - NumPy: ``baselines.numpy_closed_loop``, the loop from docs/model.md vectorised over the batch, one
   Python iteration per sample, drawing its noise with NumPy's PCG64 (the same count of normals).
   It does less than the rollout (only the NLGA compensator, no divergence checks): the
@@ -233,7 +236,7 @@ def worker(spec: dict) -> dict:
     prof = None
     for batch in spec["batches"]:
         n = int(min(40000, max(256, target // batch)))
-        loop = jaxftc.build(scenario(dtype, n))
+        loop = jaxftc.build(scenario(dtype, n)).with_config(noise_stream=spec["noise_stream"])
         keys = jax.random.split(jax.random.key(0), batch)
         loop1, keys1 = jax.device_put(loop, one), jax.device_put(keys, one)
         f1, compile1 = cm.compile_jax(batched, loop1, keys1)
@@ -338,7 +341,14 @@ MODES = tuple(cm.XLA_MODES)
 
 
 def main(argv=None) -> int:
-    args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
+    p = cm.parser(__doc__.splitlines()[0])
+    p.add_argument(
+        "--noise-stream",
+        choices=("per_step", "counter", "block"),
+        default="per_step",
+        help="LoopConfig.noise_stream of the timed jaxftc rollouts (default per_step)",
+    )
+    args = p.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
@@ -348,7 +358,13 @@ def main(argv=None) -> int:
     results = {}
     for mode in MODES:
         for dtype in ("float32", "float64"):
-            spec = dict(dtype=dtype, batches=batches(args.quick), quick=args.quick, repeats=repeats)
+            spec = dict(
+                dtype=dtype,
+                batches=batches(args.quick),
+                quick=args.quick,
+                repeats=repeats,
+                noise_stream=args.noise_stream,
+            )
             cm.log(f"== closed loop {dtype}, XLA {mode}")
             res = cm.run_worker(
                 Path(__file__), spec, cm.xla_env(mode, ncores), pin=mode in cm.PINNED_MODES
@@ -501,7 +517,8 @@ def main(argv=None) -> int:
         [
             "# Closed-loop throughput (run-steps/s)",
             "",
-            f"Machine: {cm.machine_line(prov)}. Devices: {ndev} XLA CPU devices.",
+            f"Machine: {cm.machine_line(prov)}. Devices: {ndev} XLA CPU devices. jaxftc noise "
+            f"stream: `{args.noise_stream}`.",
             "Ratios are medians of interleaved rounds (robust to load from other work; the load "
             "average is in the machine line).",
             "",
