@@ -2,12 +2,15 @@
 
     python benchmarks/filter_throughput.py [--quick] [--json FILE] [--out DIR]
 
-One filter-step is one sample of one stream. ``jaxftc.adaptive_filter.run`` (a ``lax.scan``),
-batched with ``vmap`` over streams, on one CPU device and sharded over all of them, against
-``baselines.numpy_filter_run`` (the same discretisation vectorised over the batch with NumPy)
-and ``baselines.python_filter_run`` (a per-sample loop on Python floats), on the same input in
-the same run, for batch sizes 1 to 65,536 in float32 and float64. The estimates of every
-implementation are checked equal to JAX's (tolerance per dtype, in the table).
+One filter-step is one sample of one stream. The library's batch path
+``jaxftc.adaptive_filter.run_batch`` (time-major ``(n_samples, batch)`` inputs) and
+``jaxftc.adaptive_filter.run`` (a ``lax.scan``) batched with ``vmap`` over streams, each on one
+CPU device and sharded over all of them, against ``baselines.numpy_filter_run`` (the same
+discretisation vectorised over the batch with NumPy) and ``baselines.python_filter_run`` (a
+per-sample loop on Python floats), on the same input in the same run, for batch sizes 1 to
+65,536 in float32 and float64. The estimates of every implementation are checked equal to
+NumPy's (tolerance per dtype, in the table). The headline line names the implementation, batch,
+device count and XLA flags of the best float32 rate, against ``GOAL_RATE`` (PASS/FAIL).
 
 The streams are what the filter sees in the closed loop: ``y``, ``M1``, ``M2`` of a jaxftc
 rollout of the default scenario, plus independent measurement noise per stream.
@@ -29,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as cm  # noqa: E402
 
-GOAL_RATE = 100e6  # filter-steps/s, float32
+GOAL_RATE = 300e6  # filter-steps/s, float32 (issue 12)
 GOAL_RATIO = 5.0  # JAX / NumPy at equal batch and dtype
 SAMPLE_TIME = 1e-3
 TOLERANCE = {"float64": 1e-9, "float32": 2e-3}  # max |dF_hat| / (1 + max |F_hat|)
@@ -102,18 +105,28 @@ def worker(spec: dict) -> dict:
             vmapped, mesh=mesh, in_specs=(spec,) * 3, out_specs=spec, check_vma=False
         )(y, m1, m2)
 
+    def fast(y, m1, m2):
+        # The library's batch path; on batch-sharded inputs jit partitions it over the devices.
+        return af.run_batch(params, y, m1, m2, SAMPLE_TIME)[0]
+
     rows, profile = [], {}
     for batch in spec["batches"]:
         n = int(min(2**20, max(256, target // batch)))
         y, m1, m2 = _streams(dtype, n, batch)
         args1 = [jax.device_put(a, one) for a in (y, m1, m2)]
         f1, compile1 = cm.compile_jax(vmapped, *args1)
-        fns = {"jax_1": lambda f1=f1, a=args1: f1(*a)}
+        ff1, compile_fast = cm.compile_jax(fast, *args1)
+        fns = {
+            "jax_1": lambda f1=f1, a=args1: f1(*a),
+            "fast_1": lambda f=ff1, a=args1: f(*a),
+        }
         compile_n = None
         if len(devices) > 1 and batch % len(devices) == 0:
             args_n = [jax.device_put(a, shard) for a in (y, m1, m2)]
             fn_, compile_n = cm.compile_jax(sharded, *args_n)
             fns["jax_n"] = lambda f=fn_, a=args_n: f(*a)
+            ffn, _ = cm.compile_jax(fast, *args_n)
+            fns["fast_n"] = lambda f=ffn, a=args_n: f(*a)
         numpy_k = partial(_prefix_run, bl.numpy_filter_run, params, (y, m1, m2))
         n_np = cm.calibrate(numpy_k, 32, budget, n)
         fns["numpy"] = partial(numpy_k, n_np)
@@ -125,12 +138,13 @@ def worker(spec: dict) -> dict:
             n_py = cm.calibrate(python_k, 256, budget, n)
             fns["python"] = partial(python_k, n_py)
         times = cm.interleaved(fns, repeats)
-        steps = {"jax_1": n * batch, "jax_n": n * batch, "numpy": n_np * batch, "python": n_py}
+        steps = {k: n * batch for k in ("jax_1", "jax_n", "fast_1", "fast_n")}
+        steps.update(numpy=n_np * batch, python=n_py)
         rate = {k: steps[k] / cm.median(v) for k, v in times.items()}
         per_round = {k: [steps[k] / t for t in v] for k, v in times.items()}
         ratio = {
             k: cm.median([a / b for a, b in zip(per_round[k], per_round["numpy"], strict=True)])
-            for k in ("jax_1", "jax_n")
+            for k in ("jax_1", "jax_n", "fast_1", "fast_n")
             if k in per_round
         }
         # Equality of the estimates, on the samples every implementation ran.
@@ -145,6 +159,12 @@ def worker(spec: dict) -> dict:
         err_shard = None
         if "jax_n" in fns:
             err_shard = float(np.max(np.abs(np.asarray(fns["jax_n"]()) - est)))
+        fast_est = np.asarray(fns["fast_1"]())
+        err_fast = float(np.max(np.abs(fast_est[:n_np].astype(np.float64) - ref))) / scale
+        err_fast_vmap = float(np.max(np.abs(fast_est - est))) / scale
+        err_fast_shard = None
+        if "fast_n" in fns:
+            err_fast_shard = float(np.max(np.abs(np.asarray(fns["fast_n"]()) - fast_est)))
         row = dict(
             dtype=dtype,
             batch=batch,
@@ -153,34 +173,49 @@ def worker(spec: dict) -> dict:
             n_samples_python=n_py,
             rate_jax_1=rate["jax_1"],
             rate_jax_n=rate.get("jax_n"),
+            rate_fast_1=rate["fast_1"],
+            rate_fast_n=rate.get("fast_n"),
             rate_numpy=rate["numpy"],
             rate_python=rate.get("python"),
             ratio_jax_1_numpy=ratio["jax_1"],
             ratio_jax_n_numpy=ratio.get("jax_n"),
+            ratio_fast_1_numpy=ratio["fast_1"],
+            ratio_fast_n_numpy=ratio.get("fast_n"),
             compile_s_1=compile1,
             compile_s_n=compile_n,
+            compile_s_fast=compile_fast,
             error_numpy=err_np,
             error_python=err_py,
             error_sharded=err_shard,
+            error_fast_numpy=err_fast,
+            error_fast_vmap=err_fast_vmap,
+            error_fast_sharded=err_fast_shard,
             tolerance=TOLERANCE[dtype],
             equal=bool(
                 err_np <= TOLERANCE[dtype]
+                and err_fast <= TOLERANCE[dtype]
                 and (err_py is None or err_py <= 1e-12)
                 and (err_shard is None or err_shard == 0.0)
+                and (err_fast_shard is None or err_fast_shard == 0.0)
             ),
             times=times,
         )
         rows.append(row)
         cm.log(
-            f"[filter {dtype}] B={batch:6d} n={n:7d}: JAX {rate['jax_1'] / 1e6:8.1f} M/s"
+            f"[filter {dtype}] B={batch:6d} n={n:7d}: run_batch {rate['fast_1'] / 1e6:8.1f} M/s"
+            f" (all devices {(rate.get('fast_n') or float('nan')) / 1e6:8.1f}),"
+            f" vmap(run) {rate['jax_1'] / 1e6:8.1f} M/s"
             f" (all devices {(rate.get('jax_n') or float('nan')) / 1e6:8.1f}),"
-            f" NumPy {rate['numpy'] / 1e6:7.2f} M/s, ratio {ratio['jax_1']:6.1f},"
-            f" err {err_np:.1e}"
+            f" NumPy {rate['numpy'] / 1e6:7.2f} M/s, ratio {ratio['fast_1']:6.1f},"
+            f" err {err_fast:.1e} (vmap(run) {err_np:.1e})"
         )
         if batch == max(spec["batches"]) or batch == 1:
             ops = cm.loop_body_ops(f1.as_text())
             profile[f"fusions_per_iteration_B{batch}"] = ops["fusion"]
             profile[f"copies_per_iteration_B{batch}"] = ops["copy"]
+            ops = cm.loop_body_ops(ff1.as_text())
+            profile[f"fast_fusions_per_iteration_B{batch}"] = ops["fusion"]
+            profile[f"fast_copies_per_iteration_B{batch}"] = ops["copy"]
         del y, m1, m2, args1, fns
 
     if not spec.get("profile", True):
@@ -242,13 +277,22 @@ def main(argv=None) -> int:
                 r["xla"] = mode
             results[dtype, mode] = res
     rows = [r for res in results.values() for r in res["rows"]]
+
+    def rows_of(dtype, mode):
+        return results[dtype, mode]["rows"]
+
     prov = results["float32", "default"]["provenance"]
     prov["load_average_end"] = os.getloadavg()
     prov["xla_modes"] = cm.XLA_MODES
     ndev = len(prov["devices"])
 
     def best(r):
-        return max(r["rate_jax_1"], r["rate_jax_n"] or 0.0)
+        """The library's fast path (``run_batch``) at its better device count."""
+        return max(r["rate_fast_1"], r["rate_fast_n"] or 0.0)
+
+    def where(r):
+        ndev_r = ndev if (r["rate_fast_n"] or 0.0) > r["rate_fast_1"] else 1
+        return f"at B = {r['batch']}, {ndev_r} device{'s' if ndev_r > 1 else ''}"
 
     goals = []
     for mode in MODES:
@@ -256,38 +300,57 @@ def main(argv=None) -> int:
         top = max(f32, key=best)
         goals.append(
             cm.goal(
-                f"float32 filter throughput (best batch, all devices; XLA {mode})",
+                f"float32 filter throughput, run_batch (best batch and device count; XLA {mode})",
                 best(top) / 1e6,
                 GOAL_RATE / 1e6,
                 " M steps/s",
-                f"at B = {top['batch']}",
+                where(top),
             )
         )
     for mode in MODES:
         for dtype in ("float32", "float64"):
             goals.append(
                 cm.ratio_goal(
-                    f"{dtype} JAX / NumPy at equal batch",
-                    results[dtype, mode]["rows"],
+                    f"{dtype} run_batch / NumPy at equal batch",
+                    [
+                        dict(r, ratio_jax_1_numpy=r["ratio_fast_1_numpy"])
+                        for r in rows_of(dtype, mode)
+                    ],
                     GOAL_RATIO,
                     mode,
                 )
             )
     all_equal = all(r["equal"] for r in rows)
+    f32_rows = [r for r in rows if r["dtype"] == "float32"]
+    head = max(f32_rows, key=best)
+    head_flags = cm.xla_env(head["xla"], ncores)["XLA_FLAGS"]
+    head_pinned = " (worker pinned to one core)" if head["xla"] in cm.PINNED_MODES else ""
+    headline = (
+        f"Headline: {best(head) / 1e6:.0f} M filter-steps/s in float32 "
+        f"({'PASS' if best(head) >= GOAL_RATE else 'FAIL'} against {GOAL_RATE / 1e6:.0f} M/s): "
+        f"`jaxftc.adaptive_filter.run_batch`, time-major `(n_samples, batch)` inputs, "
+        f"{where(head)}, XLA mode `{head['xla']}`{head_pinned}, "
+        f"`XLA_FLAGS={head_flags}`; vmap(run) in the same run: "
+        f"{max(head['rate_jax_1'], head['rate_jax_n'] or 0.0) / 1e6:.0f} M/s."
+    )
 
     headers = [
         "XLA",
         "dtype",
         "batch",
         "samples",
-        "JAX 1 dev (M/s)",
-        f"JAX {ndev} dev (M/s)",
+        "run_batch 1 dev (M/s)",
+        f"run_batch {ndev} dev (M/s)",
+        "vmap(run) 1 dev (M/s)",
+        f"vmap(run) {ndev} dev (M/s)",
         "NumPy (M/s)",
         "Python (M/s)",
-        "JAX/NumPy",
-        f"JAX {ndev} dev/NumPy",
-        "compile (s)",
-        "max rel. err vs NumPy",
+        "run_batch/NumPy",
+        f"run_batch {ndev} dev/NumPy",
+        "vmap(run)/NumPy",
+        "compile run_batch (s)",
+        "run_batch max rel. err vs NumPy",
+        "vmap(run) max rel. err vs NumPy",
     ]
     table = cm.markdown_table(
         headers,
@@ -297,13 +360,17 @@ def main(argv=None) -> int:
                 r["dtype"],
                 r["batch"],
                 r["n_samples"],
+                r["rate_fast_1"] / 1e6,
+                (r["rate_fast_n"] or float("nan")) / 1e6,
                 r["rate_jax_1"] / 1e6,
                 (r["rate_jax_n"] or float("nan")) / 1e6,
                 r["rate_numpy"] / 1e6,
                 (r["rate_python"] or float("nan")) / 1e6,
+                r["ratio_fast_1_numpy"],
+                r["ratio_fast_n_numpy"] or float("nan"),
                 r["ratio_jax_1_numpy"],
-                r["ratio_jax_n_numpy"] or float("nan"),
-                r["compile_s_1"],
+                r["compile_s_fast"],
+                r["error_fast_numpy"],
                 r["error_numpy"],
             ]
             for r in rows
@@ -319,16 +386,21 @@ def main(argv=None) -> int:
             f"- {dtype}, default XLA: one scan iteration at B = 1 costs "
             f"{cm.fmt(p['scan_iteration_ns_B1'])} ns; {p.get('fusions_per_iteration_B1')} fusion "
             f"kernels and {p.get('copies_per_iteration_B1')} buffer copies per iteration; best "
-            f"single-device batch {p['best_batch_1_device']}: {unroll}"
+            f"single-device batch {p['best_batch_1_device']}: {unroll}; run_batch: "
+            f"{p.get('fast_fusions_per_iteration_B1')} fusions and "
+            f"{p.get('fast_copies_per_iteration_B1')} copies per iteration"
         )
     for dtype in ("float32", "float64"):
         per_iter = {
             mode: {
-                r["batch"]: 1e9 * r["batch"] / r["rate_jax_1"] for r in results[dtype, mode]["rows"]
+                r["batch"]: 1e9 * r["batch"] / r["rate_fast_1"]
+                for r in results[dtype, mode]["rows"]
             }
             for mode in MODES
         }
-        prof_lines.append(cm.per_mode_line(f"{dtype}, ns per scan iteration (1 device)", per_iter))
+        prof_lines.append(
+            cm.per_mode_line(f"{dtype}, ns per run_batch loop iteration (1 device)", per_iter)
+        )
     md = "\n".join(
         [
             "# Filter throughput (filter-steps/s)",
@@ -337,15 +409,23 @@ def main(argv=None) -> int:
             "Ratios are medians of interleaved rounds (robust to load from other work; the load "
             "average is in the machine line).",
             "",
+            headline,
+            "",
             table,
             "",
-            f"JAX: `vmap` of `jaxftc.adaptive_filter.run` over the streams; {ndev} dev: the batch "
-            "sharded over the devices with `shard_map`. NumPy: "
+            "run_batch: `jaxftc.adaptive_filter.run_batch` (the library's batch path: a loop over "
+            "time on time-major `(n_samples, batch)` arrays, each step one `(batch,)` vector, a "
+            "five-value loop state, the first sample run on its own, `(1 - exp(-z))/z` without "
+            f"`expm1`); {ndev} dev: the same call under `jit` on inputs whose batch axis is "
+            "sharded over the devices (`NamedSharding`), which XLA partitions with no "
+            "communication. vmap(run): `vmap` of `jaxftc.adaptive_filter.run` over the streams; "
+            f"{ndev} dev: sharded with `shard_map`. NumPy: "
             "`baselines.numpy_filter_run`, vectorised over the batch, one core. Python: per-sample "
             "loop on floats (float64), B = 1. " + cm.MODES_NOTE,
             "",
-            f"Estimates equal to NumPy's (and the Python loop's, 1e-12) within tolerance "
-            f"{TOLERANCE}: {'yes' if all_equal else 'NO'}.",
+            f"Estimates of vmap(run) and run_batch equal to NumPy's (and the Python loop's, 1e-12) "
+            f"within tolerance {TOLERANCE}, sharded equal to one device bit for bit: "
+            f"{'yes' if all_equal else 'NO'}.",
             "",
             "## Goals",
             "",
@@ -359,7 +439,24 @@ def main(argv=None) -> int:
     plt = cm.figure()
     fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
     for ax, dtype in zip(axs, ("float32", "float64"), strict=True):
-        cm.plot_modes(ax, results, dtype, "JAX", ndev)
+        cm.plot_modes(ax, results, dtype, "vmap(run)", ndev)
+        for mode, style in cm.MODE_STYLES.items():
+            rs = results[dtype, mode]["rows"]
+            ax.plot(
+                [r["batch"] for r in rs],
+                [r["rate_fast_1"] for r in rs],
+                "D" + style,
+                c="C3",
+                label=f"run_batch 1 dev, {mode}",
+            )
+            sh = [(r["batch"], r["rate_fast_n"]) for r in rs if r["rate_fast_n"]]
+            if sh:
+                ax.plot(
+                    *zip(*sh, strict=True),
+                    "P" + style,
+                    c="C4",
+                    label=f"run_batch {ndev} dev, {mode}",
+                )
         rs = results[dtype, "default"]["rows"]
         ax.plot(
             [r["batch"] for r in rs], [r["rate_numpy"] for r in rs], "^-", c="C1", label="NumPy"
@@ -368,7 +465,7 @@ def main(argv=None) -> int:
         if py:
             ax.plot(*zip(*py, strict=True), "kx", ms=9, label="pure Python")
         if dtype == "float32":
-            ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label="goal 100 M/s")
+            ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label=f"goal {GOAL_RATE / 1e6:.0f} M/s")
         ax.set(xscale="log", yscale="log", xlabel="batch (streams)", title=f"filter, {dtype}")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
@@ -381,12 +478,14 @@ def main(argv=None) -> int:
         rows=rows,
         profile={f"{d}/{m}": v["profile"] for (d, m), v in results.items()},
         goals=goals,
+        headline=headline,
         estimates_equal=all_equal,
         wall_s=time.perf_counter() - t0,
     )
     for p in cm.write_outputs(args.out, "filter_throughput", md, payload, args.json, fig):
         cm.log(f"wrote {p}")
     print(md)
+    cm.log(headline)
     return 0
 
 

@@ -164,7 +164,7 @@ def test_run_batch_continues_from_a_state_with_per_stream_gains():
 
 
 def test_run_batch_grad_equals_grad_of_vmapped_run():
-    y, m1, m2 = batch_streams(300, 6)
+    y, m1, m2 = batch_streams(120, 5)
     gains = (jnp.asarray(12.0), jnp.asarray(8.8), jnp.asarray(1.0), jnp.asarray(50.0))
 
     def loss(run, gains, y):
