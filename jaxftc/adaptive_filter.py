@@ -245,9 +245,14 @@ def run_batch(
     time-major array is contiguous), its state is the five filter quantities only (the last
     sample's inputs are read back from the arrays, the ``started`` flag is resolved by
     running the first sample on its own), and ``(1 - exp(-z)) / z`` avoids ``expm1``
-    (:func:`_one_minus_exp_over_fast`). About 1.5-3x ``vmap(run)`` on one device; shard the
-    batch axis over devices (``jax.sharding``) to use several cores: the streams are
-    independent, so no data moves between devices.
+    (:func:`_one_minus_exp_over_fast`). Typically 1.2-1.9x ``vmap(run)`` on one device
+    (benchmarks/filter_throughput.py). Shard the batch axis over devices (``jax.sharding``,
+    or ``shard_map``) to use several cores: the streams are independent, so no data moves
+    between devices. On CPU the fastest setting is XLA's
+    ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000``
+    (in ``XLA_FLAGS``, set before JAX starts): the whole loop then compiles to one kernel,
+    with no per-step dispatch, which pays most at a few hundred to a few thousand streams per
+    device.
 
     Composes with ``jit``, ``vmap`` (over an extra leading axis) and ``grad``.
 
