@@ -10,11 +10,13 @@ Runs ``vmap(jaxftc.rollout_metrics)`` at one batch size in a worker pinned to on
 that XLA records every kernel it runs, traces one call with ``jax.profiler.trace`` and sums the
 recorded kernels by name (``jax.profiler.ProfileData``). Reports the time per run-step of each
 kernel (ns per element per call; every kernel of the loop body runs once per step over the
-batch) and which of them hash or transform the noise (Threefry ``xor``, ``erf_inv``'s
-``log-plus-one``), from the compiled HLO. Tracing adds a little time per kernel; the untraced
+batch) and which of them hash or transform the noise (the hashes' ``xor``, ``erf_inv``'s
+``log-plus-one``, the counter stream's inverse CDF's ``log``), from the compiled HLO. Tracing
+adds a little time per kernel; the untraced
 time per run-step is given too.
 
-Writes ``profile_rollout.md`` and ``.json`` under ``--out``.
+Writes ``profile_rollout.md`` and ``.json`` under ``--out`` (``profile_rollout_STREAM.*`` for a
+``--noise-stream`` other than ``per_step``).
 
 ``--compare`` instead times whole rollouts untraced, one program per noise stream and batch
 size, in one pinned worker: ``--rounds`` interleaved rounds (each stream once per round, in
@@ -205,6 +207,7 @@ def worker(spec: dict) -> dict:
                 threefry_xor=ops.get("xor", 0),
                 multiply=ops.get("multiply", 0),
                 erf_inv=ops.get("log-plus-one", 0),
+                log=ops.get("log", 0),
             )
         )
     return dict(
@@ -251,10 +254,18 @@ def main(argv=None) -> int:
     res = cm.run_worker(Path(__file__), spec, env, pin=True)
     ks = res["kernels"]
     per_step = sum(k["ns_per_run_step"] for k in ks)
-    noise = [k for k in ks if k["threefry_xor"] or k["erf_inv"]]
+    noise = [k for k in ks if k["threefry_xor"] or k["erf_inv"] or k.get("log")]
     noise_ns = sum(k["ns_per_run_step"] for k in noise)
     rows = [
-        [k["name"], k["calls"], k["ns_per_run_step"], k["ops"], k["threefry_xor"], k["erf_inv"]]
+        [
+            k["name"],
+            k["calls"],
+            k["ns_per_run_step"],
+            k["ops"],
+            k["threefry_xor"],
+            k["erf_inv"],
+            k["log"],
+        ]
         for k in ks[:25]
     ]
     prov = res["provenance"]
@@ -264,7 +275,7 @@ def main(argv=None) -> int:
             "",
             f"Machine: {cm.machine_line(prov)}. One XLA CPU device, worker pinned to one core "
             f"(CPUs allowed: {res['cpus_allowed']}). {args.dtype}, batch {args.batch}, "
-            f"{args.steps} steps.",
+            f"{args.steps} steps, noise stream `{args.noise_stream}`.",
             "",
             f"- untraced: {res['ns_per_run_step']:.1f} ns per run-step; traced: "
             f"{res['traced_ns_per_run_step']:.1f} ns, of which the kernels below "
@@ -272,9 +283,14 @@ def main(argv=None) -> int:
             f"- {len(ks)} distinct kernels ran "
             f"({res['kernels_per_iteration']['fusion']} fusions and "
             f"{res['kernels_per_iteration']['copy']} copies in the loop body, once per step)",
-            f"- the noise (kernels holding Threefry rounds or erf_inv): {len(noise)} kernels, "
+            f"- the noise (kernels holding hash `xor`s, erf_inv or log): {len(noise)} kernels, "
             f"{noise_ns:.1f} ns per run-step ({100 * noise_ns / per_step:.0f} % of the kernels' "
-            "time); five standard normals per sample, bit-identical to `jax.random.normal`",
+            "time); five standard normals per sample, "
+            + {
+                "per_step": "bit-identical to `jax.random.normal`",
+                "counter": "the counter stream (lowbias32 x2 hash, AS 241 inverse CDF)",
+                "block": "drawn before the loop (`jax.random.normal`)",
+            }[args.noise_stream],
             "",
             cm.markdown_table(
                 [
@@ -282,19 +298,22 @@ def main(argv=None) -> int:
                     "calls",
                     "ns per run-step",
                     "HLO ops",
-                    "Threefry xor ops",
+                    "xor ops",
                     "erf_inv",
+                    "log",
                 ],
                 rows,
             ),
             "",
             "The 25 most expensive kernels. A Threefry-2x32 hash is 20 rounds with one `xor` "
-            "each (plus key schedule): a kernel with ~20 `xor` computes one hash per element.",
+            "each (plus key schedule): a kernel with ~20 `xor` computes one hash per element; "
+            "the counter stream's hash has 7 `xor` and its inverse CDF one `log`.",
         ]
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "profile_rollout.md").write_text(md + "\n")
-    (args.out / "profile_rollout.json").write_text(json.dumps(res, indent=1))
+    stem = "profile_rollout" + ("" if args.noise_stream == "per_step" else f"_{args.noise_stream}")
+    (args.out / f"{stem}.md").write_text(md + "\n")
+    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     print(md)

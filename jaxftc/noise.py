@@ -241,7 +241,7 @@ def normal_quantile(q: Array) -> Array:
 
     XLA:CPU contracts ``a * b + c`` into one fused multiply-add inside a kernel, so the same
     polynomial rounds differently where a program splits it over kernels (op by op, eagerly; or
-    fused with the hash at batch 1 but not at batch 64: 1-2 ulp apart in 10-30 % of values).
+    fused with the hash at batch 1 but not at batch 64: 1-2 ulp apart in 10-40 % of values).
     As one jitted function behind optimisation barriers it is one kernel in every program
     measured (eager, jit, vmap, scan, rollouts of any batch and horizon;
     ``tests/test_noise_counter.py``), bit for bit."""
