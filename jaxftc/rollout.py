@@ -324,12 +324,8 @@ def estimator_gains(scenario: Scenario) -> dict[str, dict[str, float]]:
     nominal = model.params(s.nominal)
     x0, _ = model.equilibrium(nominal)
     x0 = jnp.asarray(np.asarray(x0, np.float64), nominal[0].dtype)
-    out = decoupled_output(model)
-    m1 = abs(float(out.m1(tuple(x0[j] for j in range(model.n_states)), nominal)))
-    dy = np.asarray(
-        jax.grad(lambda x: out.output(tuple(x[j] for j in range(model.n_states)), nominal))(x0),
-        np.float64,
-    )
+    m1, dy = _channel_at(model, nominal, x0)
+    m1, dy = abs(float(m1)), np.asarray(dy, np.float64)
     sigma = np.asarray(s.noise.state_std, np.float64)
     floor = (1e-6 * float(np.sum(np.abs(dy) * np.asarray(model.state_scale()))) or 1e-12) ** 2
     r = max(float(np.sum((dy * sigma) ** 2)), floor)
@@ -355,6 +351,17 @@ def estimator_gains(scenario: Scenario) -> dict[str, dict[str, float]]:
     if st["smoothing"] is None:
         st["smoothing"] = _round(math.sqrt(r))
     return given
+
+
+@partial(jax.jit, static_argnums=0)
+def _channel_at(model: Plant, nominal, x0):
+    # ``M1`` and the output's gradient at x0, as one compiled program (eagerly, every
+    # primitive compiles on its own: about a second of a build).
+    out = decoupled_output(model)
+    n = model.n_states
+    m1 = out.m1(tuple(x0[j] for j in range(n)), nominal)
+    dy = jax.grad(lambda x: out.output(tuple(x[j] for j in range(n)), nominal))(x0)
+    return m1, dy
 
 
 def _round(value: float) -> float:
