@@ -228,7 +228,8 @@ class LocalProcesses:
     def __init__(self, directory, processes: int):
         import tempfile
 
-        self.cpus = _usable_cpus()[:processes]
+        self.usable = _usable_cpus()
+        self.cpus = self.usable[:processes]
         env = dict(os.environ)
         env["XLA_FLAGS"] = " ".join(
             f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
@@ -255,6 +256,11 @@ class LocalProcesses:
         import jax
 
         jax.config.update("jax_num_cpu_devices", 1)
+
+    def release(self) -> None:
+        """Let this process use every usable core again (the others have exited)."""
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, set(self.usable))
 
     def running(self) -> bool:
         return any(c.poll() is None for c in self.children)
@@ -329,14 +335,29 @@ def _work(args) -> int:
     return 0
 
 
+def _backend_started() -> bool:
+    """Whether JAX has started its backend in this process (the command was called from a
+    program that already computed with JAX): then it cannot be given one device per core, and
+    the run stays in this process."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+        return False
+
+
 def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
     processes = args.local_processes or default_processes(args)
+    if processes > 1 and _backend_started():
+        processes = 1
     if processes > 1:
         from . import store
+        from .runner import balanced_chunk
 
         store.claim(directory, cfg, resume)
         # No more processes than chunks left to compute.
-        chunk = cfg.chunk_size
+        chunk = balanced_chunk(cfg.runs, cfg.chunk_size)
         n_chunks = -(-cfg.runs // chunk)
         left = sum(
             1
@@ -389,6 +410,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes) ->
         check_interrupt=check_interrupt,
         others=None if local is None else local.running,
         processes=processes,
+        release=None if local is None else local.release,
     )
     import jax
 

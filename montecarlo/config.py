@@ -7,14 +7,16 @@ see :mod:`jaxftc.distribution`):
 key                  default meaning
 ==================== ======= ===============================================================
 runs                 1000    number of sampled scenarios N (each runs every compensator)
-chunk_size           256     runs per compiled chunk (rounded up to a multiple of the devices)
+chunk_size           256     most runs per compiled chunk (lowered so that the last chunk is
+                             not mostly padding, rounded up to a multiple of the devices)
 seed                 (sim.)  root PRNG seed; default ``simulation.seed``
 duration             20.0    horizon, s (sets ``simulation.duration``)
 switch_on            0.0     compensation on from, s (sets ``compensator.switch_on``)
 state_limit          (plant) |state| past which a run is diverged, per state (the plant's
                              ``divergence_limits``; cart-pole: 5 m and 1 rad)
-envelope_runs        256     runs recorded (decimated) for the friction-error envelope plot
-envelope_samples     200     time samples of that envelope
+envelope_runs        256     runs recorded (decimated, in the chunks' pass) for the
+                             friction-error envelope plot
+envelope_samples     200     time samples of that envelope (about: a divisor of the steps)
 compensators         (four)  the compensators run on every sampled scenario (common random
                              numbers): default ``none, nlga, model, oracle``; any of
                              ``jaxftc.compensators.ALL`` (the rival estimators too)

@@ -40,6 +40,10 @@ METRICS = (
     "control_variation",
 )
 STATUSES = ("ok", "diverged", "nonfinite")
+NOISE_STREAM = "counter"
+"""The noise stream of every run (:mod:`jaxftc.noise`): the counter-based generator, the
+cheapest per step. A run replays with ``jaxftc.rollout(loop.with_config(noise_stream=
+"counter"), noise_key)`` (:func:`run_keys`)."""
 
 
 class ChunkResult(NamedTuple):
@@ -132,6 +136,8 @@ class Engine:
             as the metrics, by the same compiled program (every run of a chunk records; the
             chunks past the recorded runs drop it). 0: nothing recorded.
         envelope_samples: see ``envelope_runs``.
+        noise_stream: the loops' :attr:`jaxftc.rollout.LoopConfig.noise_stream` (default
+            :data:`NOISE_STREAM`).
     """
 
     def __init__(
@@ -144,6 +150,7 @@ class Engine:
         compensators=COMPENSATORS,
         envelope_runs: int = 0,
         envelope_samples: int = 200,
+        noise_stream: str = NOISE_STREAM,
     ):
         self.devices = list(jax.devices() if devices is None else devices)
         n_dev = len(self.devices)
@@ -152,7 +159,7 @@ class Engine:
         self.sharded = NamedSharding(self.mesh, PartitionSpec("runs"))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
         self.compensators = tuple(compensators)
-        self.loop = loop.with_estimators(self.compensators).with_config(noise_stream="per_step")
+        self.loop = loop.with_estimators(self.compensators).with_config(noise_stream=noise_stream)
         self.dist = dist
         self.seed = seed
         self._compiled = None
@@ -237,8 +244,18 @@ def envelope_kinds(compensators) -> tuple[str, ...]:
     return tuple(k for k in compensators if k not in ("none", "oracle"))
 
 
-def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int, kinds=ENVELOPE_KINDS):
-    """Friction-estimate error over time for the first ``runs`` runs (decimated recording).
+def envelope(
+    loop,
+    dist: Distribution,
+    seed: int,
+    runs: int,
+    samples: int,
+    kinds=ENVELOPE_KINDS,
+    noise_stream: str = NOISE_STREAM,
+):
+    """Friction-estimate error over time for the first ``runs`` runs (decimated recording), in
+    a program of its own: what :class:`Engine` records in its chunks (``envelope_runs``),
+    computed apart (a check of it).
 
     Returns:
         ``(time (k,), error, ok)``: ``error[kind]`` ``(runs, k)`` is the error of the estimate
@@ -249,7 +266,7 @@ def envelope(loop, dist: Distribution, seed: int, runs: int, samples: int, kinds
     kinds = tuple(kinds)
     n = loop.config.n_steps
     every = decimation(n, samples)
-    loop = loop.with_estimators(kinds).with_config(noise_stream="per_step")
+    loop = loop.with_estimators(kinds).with_config(noise_stream=noise_stream)
     hots = selectors(kinds, loop.params.sample_time.dtype)
 
     def one(index):

@@ -148,18 +148,23 @@ def summary(cfg: MonteCarloConfig, result: ChunkResult) -> dict[str, Any]:
             "failure_rate": failed / n,
             "failure_rate_ci": stats.wilson(failed, n),
         }
-        for m in SUMMARY_METRICS:
-            entry[m] = stats.describe(_metric(result, m, kinds)[ok, j])
         per[c] = entry
+    values = {m: _metric(result, m, kinds) for m in SUMMARY_METRICS}
+    cells = [(c, m) for c in kinds for m in SUMMARY_METRICS]
+    ok = {c: result.status[:, kinds.index(c)] == OK for c in kinds}
+    described = stats.describe_many([values[m][ok[c], kinds.index(c)] for c, m in cells])
+    for (c, m), d in zip(cells, described, strict=True):
+        per[c][m] = d
     pairs: dict[str, Any] = {}
     others = [k for k in kinds if k not in ("nlga", "oracle")] if "nlga" in kinds else []
-    for other in others:
-        a, b = kinds.index("nlga"), kinds.index(other)
-        both = (result.status[:, a] == OK) & (result.status[:, b] == OK)
-        pairs[f"nlga-{other}"] = {
-            m: stats.paired(_metric(result, m, kinds)[both, a], _metric(result, m, kinds)[both, b])
-            for m in SUMMARY_METRICS
-        }
+    cells = [(o, m) for o in others for m in SUMMARY_METRICS]
+    a = kinds.index("nlga") if others else 0
+    both = {o: ok["nlga"] & ok[o] for o in others}
+    differences = stats.paired_many(
+        [(values[m][both[o], a], values[m][both[o], kinds.index(o)]) for o, m in cells]
+    )
+    for (o, m), d in zip(cells, differences, strict=True):
+        pairs.setdefault(f"nlga-{o}", {})[m] = d
     return {
         "runs": n,
         "compensators": per,

@@ -81,6 +81,7 @@ def run(
     check_interrupt: Callable[[], None] | None = None,
     others: Callable[[], bool] | None = None,
     processes: int = 1,
+    release: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Compute (or complete) a Monte Carlo in ``directory``.
 
@@ -100,6 +101,8 @@ def run(
             unfinished, and writes the outputs from the chunks on disk.
         processes: how many processes share the chunks (for the progress line and
             ``run.json``).
+        release: called once every chunk is done: gives this process back every core (it
+            was pinned to one while the chunks were computed) for the outputs.
 
     Returns:
         The summary (also in ``summary.json``), or ``{"complete": False, ...}`` when stopped
@@ -207,20 +210,35 @@ def run(
             flush=True,
         )
     tail = {}
+    if release is not None:
+        release()
     result = store.concatenate(list(results.values()))
-    summary = report.summary(cfg, result)
     env = _envelope(result, engine)
-    tail["statistics_s"] = time.perf_counter() - t_tail
+    # The statistics (NumPy/SciPy, mostly without the GIL) in a thread beside the CSV and the
+    # plots (mostly Python): on two cores the tail takes about the longer of the two.
+    from concurrent.futures import ThreadPoolExecutor
+
+    def statistics():
+        t = time.perf_counter()
+        out = report.summary(cfg, result)
+        tail["statistics_s"] = time.perf_counter() - t
+        return out
+
+    with ThreadPoolExecutor(1, thread_name_prefix="jaxftc-statistics") as pool:
+        pending = pool.submit(statistics)
+        plots = []
+        if main:
+            t = time.perf_counter()
+            report.write_csv(directory / "runs.csv", result, cfg.compensators)
+            tail["csv_s"] = time.perf_counter() - t
+            check()
+            t = time.perf_counter()
+            plots = report.plots(directory, cfg, result, env)
+            tail["plots_s"] = time.perf_counter() - t
+        summary = pending.result()
     check()
     if main:
-        t = time.perf_counter()
-        report.write_csv(directory / "runs.csv", result, cfg.compensators)
         write_json(directory / "summary.json", summary)
-        tail["files_s"] = time.perf_counter() - t
-        check()
-        t = time.perf_counter()
-        plots = report.plots(directory, cfg, result, env)
-        tail["plots_s"] = time.perf_counter() - t
         check()
         write_json(
             directory / "run.json",
@@ -273,6 +291,13 @@ def _preload_tail() -> None:
     threading.Thread(target=load, name="jaxftc-preload", daemon=True).start()
 
 
+def balanced_chunk(runs: int, chunk_size: int) -> int:
+    """The chunk size actually used: the smallest that keeps the number of chunks of
+    ``chunk_size`` (10,000 runs in chunks of 256: 40 chunks of 250, not 39 of 256 and a 41st
+    padded with 240 runs computed for nothing). Results do not depend on it."""
+    return -(-runs // -(-runs // chunk_size))
+
+
 def _engine(cfg: MonteCarloConfig) -> tuple[jaxftc.ClosedLoop, Engine]:
     # Under jax.distributed, build's own small computations (LQR, design checks) stay local.
     with jax.default_device(jax.local_devices()[0]):
@@ -284,7 +309,7 @@ def _engine(cfg: MonteCarloConfig) -> tuple[jaxftc.ClosedLoop, Engine]:
         loop,
         cfg.distribution,
         cfg.seed,
-        cfg.chunk_size,
+        balanced_chunk(cfg.runs, cfg.chunk_size),
         compensators=cfg.compensators,
         envelope_runs=min(cfg.envelope_runs, cfg.runs),
         envelope_samples=cfg.envelope_samples,

@@ -35,12 +35,13 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (low, high)
 
 
-def quantile_ci(x: np.ndarray, q: float, z: float = Z95) -> tuple[float, float]:
-    """Distribution-free interval of the ``q`` quantile from order statistics."""
+def quantile_ci(x: np.ndarray, q: float, z: float = Z95, presorted: bool = False):
+    """Distribution-free interval of the ``q`` quantile from order statistics (``presorted``:
+    ``x`` is sorted already)."""
     n = x.size
     if n == 0:
         return (math.nan, math.nan)
-    s = np.sort(x)
+    s = x if presorted else np.sort(x)
     half = z * math.sqrt(n * q * (1 - q))
     lo = int(max(0, math.floor(n * q - half)))
     hi = int(min(n - 1, math.ceil(n * q + half)))
@@ -49,7 +50,54 @@ def quantile_ci(x: np.ndarray, q: float, z: float = Z95) -> tuple[float, float]:
 
 def describe(x: np.ndarray, rng_seed: int = 0) -> dict[str, Any]:
     """Mean, std, median, p5, p95 of ``x`` with 95 % intervals, and ``n``."""
-    x = np.asarray(x, np.float64)
+    return describe_many([x], rng_seed)[0]
+
+
+def describe_many(samples, rng_seed: int = 0) -> list[dict[str, Any]]:
+    """:func:`describe` of each sample, the std bootstraps of samples of one size batched into
+    one ``scipy.stats.bootstrap`` call (the same resamples as one call each: every call draws
+    them from ``default_rng(rng_seed)``), so that a summary's dozens of intervals cost about
+    one."""
+    xs = [np.asarray(x, np.float64) for x in samples]
+    out = [_describe_without_std_ci(x) for x in xs]
+    by_size: dict[int, list[int]] = {}
+    for i, x in enumerate(xs):
+        if x.size > 1 and np.ptp(x) > 0:
+            by_size.setdefault(x.size, []).append(i)
+        else:
+            out[i]["std_ci"] = (0.0, 0.0) if x.size > 1 else (math.nan, math.nan)
+    for rows in by_size.values():
+        from scipy.stats import bootstrap
+
+        # Centred (the std is shift-invariant), the sums of a single pass (np.std's
+        # temporaries of every resample were most of a summary's time) lose nothing.
+        data = np.stack([xs[i] - xs[i].mean() for i in rows])
+        res = bootstrap(
+            (data,),
+            _std_last_axis,
+            vectorized=True,
+            n_resamples=400,
+            method="percentile",
+            rng=np.random.default_rng(rng_seed),
+            axis=-1,
+        )
+        low = np.atleast_1d(res.confidence_interval.low)
+        high = np.atleast_1d(res.confidence_interval.high)
+        for r, i in enumerate(rows):
+            out[i]["std_ci"] = (float(low[r]), float(high[r]))
+    return out
+
+
+def _std_last_axis(v: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Sample standard deviation (``ddof=1``) along the last axis, in one pass over ``v``."""
+    assert axis in (-1, v.ndim - 1)
+    n = v.shape[-1]
+    total = v.sum(axis=-1)
+    squares = np.einsum("...i,...i->...", v, v)
+    return np.sqrt(np.maximum(squares - total * total / n, 0.0) / (n - 1))
+
+
+def _describe_without_std_ci(x: np.ndarray) -> dict[str, Any]:
     n = x.size
     if n == 0:
         nan = math.nan
@@ -57,44 +105,34 @@ def describe(x: np.ndarray, rng_seed: int = 0) -> dict[str, Any]:
     mean = float(x.mean())
     std = float(x.std(ddof=1)) if n > 1 else 0.0
     half = Z95 * std / math.sqrt(n)
-    out = {
+    s = np.sort(x)
+    return {
         "n": n,
         "mean": mean,
         "mean_ci": (mean - half, mean + half),
         "std": std,
-        "median": float(np.median(x)),
-        "median_ci": quantile_ci(x, 0.5),
-        "p5": float(np.quantile(x, 0.05)),
-        "p5_ci": quantile_ci(x, 0.05),
-        "p95": float(np.quantile(x, 0.95)),
-        "p95_ci": quantile_ci(x, 0.95),
+        "median": float(np.median(s)),
+        "median_ci": quantile_ci(s, 0.5, presorted=True),
+        "p5": float(np.quantile(s, 0.05)),
+        "p5_ci": quantile_ci(s, 0.05, presorted=True),
+        "p95": float(np.quantile(s, 0.95)),
+        "p95_ci": quantile_ci(s, 0.95, presorted=True),
     }
-    if n > 1 and np.ptp(x) > 0:
-        from scipy.stats import bootstrap
-
-        res = bootstrap(
-            (x,),
-            lambda v, axis: np.std(v, ddof=1, axis=axis),
-            vectorized=True,
-            n_resamples=400,
-            method="percentile",
-            rng=np.random.default_rng(rng_seed),
-        )
-        out["std_ci"] = (float(res.confidence_interval.low), float(res.confidence_interval.high))
-    elif n > 1:
-        out["std_ci"] = (0.0, 0.0)
-    else:
-        out["std_ci"] = (math.nan, math.nan)
-    return out
 
 
 def paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
     """``a - b`` per run: its statistics, and the win rate ``P(a < b)`` (lower is better)."""
-    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    wins = int(np.sum(d < 0))
-    out = describe(d)
-    out["win_rate"] = wins / d.size if d.size else math.nan
-    out["win_rate_ci"] = wilson(wins, d.size)
+    return paired_many([(a, b)])[0]
+
+
+def paired_many(pairs, rng_seed: int = 0) -> list[dict[str, Any]]:
+    """:func:`paired` of each ``(a, b)``, bootstraps batched as :func:`describe_many`."""
+    ds = [np.asarray(a, np.float64) - np.asarray(b, np.float64) for a, b in pairs]
+    out = describe_many(ds, rng_seed)
+    for d, o in zip(ds, out, strict=True):
+        wins = int(np.sum(d < 0))
+        o["win_rate"] = wins / d.size if d.size else math.nan
+        o["win_rate_ci"] = wilson(wins, d.size)
     return out
 
 

@@ -74,20 +74,22 @@ def _resume(out: Path) -> None:
 
 def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_path):
     out = tmp_path / "mc"
-    argv = ["--runs", "400", "--chunk-size", "8", "--no-progress", "--out", str(out), *RUN]
+    # 250 chunks: with one process per core (the default) the chunks go fast; the interrupt
+    # comes once both processes compute (a few chunks saved).
+    argv = ["--runs", "4000", "--chunk-size", "16", "--no-progress", "--out", str(out), *RUN]
     proc = _start("montecarlo.cli", argv)
     chunks = out / "chunks"
-    _wait_for(lambda: chunks.is_dir() and any(chunks.glob("c*.npz")), proc)
+    _wait_for(lambda: chunks.is_dir() and len(list(chunks.glob("c*.npz"))) >= 4, proc)
     rc, err = _interrupt(proc)
     assert rc == 130, err
     assert "Traceback" not in err and err.rstrip().endswith("jaxftc: interrupted"), err
     saved = sorted(p.name for p in chunks.iterdir())
-    assert 1 <= len(saved) < 50 and all(n.endswith(".npz") for n in saved), saved
+    assert 4 <= len(saved) < 250 and all(n.endswith(".npz") for n in saved), saved
     assert not (out / "summary.json").exists()
     # The default layout's other process (one per core) stopped with the first one.
     assert _processes_of(out) == [], _processes_of(out)
     _resume(out)
-    assert len(list(chunks.glob("c*.npz"))) == 50
+    assert len(list(chunks.glob("c*.npz"))) == 250
 
 
 def _processes_of(out: Path) -> list[int]:

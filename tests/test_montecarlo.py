@@ -16,7 +16,7 @@ import jaxftc
 from jaxftc.distribution import sample
 from jaxftc.plants import cart_pole as plant
 from montecarlo import cli, config, report, runner, stats
-from montecarlo.engine import Engine, run_keys
+from montecarlo.engine import NOISE_STREAM, Engine, envelope, run_keys
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "montecarlo.duration=0.5", "--set", "montecarlo.envelope_runs=3"]
@@ -78,11 +78,35 @@ def test_common_random_numbers_and_per_run_keys(reference_dir):
     np.testing.assert_allclose(res.draws["friction.coulomb"][0], cols["friction.coulomb"][4])
     # every compensator of a run sees the same noise key: rerun each one alone, independently
     k_sample, k_noise = run_keys(jax.random.key(cfg.seed), 4)
-    sampled, draws = sample(cfg.distribution, loop.with_config(noise_stream="per_step"), k_sample)
+    sampled, draws = sample(cfg.distribution, loop.with_config(noise_stream=NOISE_STREAM), k_sample)
     np.testing.assert_allclose(draws["plant.cart_mass"], cols["plant.cart_mass"][4], rtol=1e-15)
     for c in ("none", "nlga", "model", "oracle"):
         m = jax.jit(jaxftc.rollout_metrics)(sampled.with_compensator(c), k_noise)
         np.testing.assert_allclose(m.tracking_rmse, cols[f"{c}.tracking_rmse"][4], rtol=1e-12)
+
+
+def test_envelope_recorded_in_the_chunks_is_a_separate_recording(reference_dir):
+    """The chunk program records the first runs' estimate errors in the same pass as the
+    metrics; a program of its own (engine.envelope, rollout every k samples) gives them too."""
+    cfg = _cfg(chunk=2)
+    kept = {}
+    for path in sorted((reference_dir / "chunks").glob("c*.npz")):
+        with np.load(path) as z:
+            for name in z.files:
+                if name.startswith("envelope."):
+                    kept.setdefault(name[9:], []).append(z[name])
+    assert kept["index"][0].tolist() == [0, 1] and kept["index"][1].tolist() == [2]
+    assert len(kept["index"]) == 2  # chunks 0 and 1 hold runs 0-2; chunk 2 records none
+    loop = jaxftc.build(cfg.scenario)
+    time, error, ok = envelope(loop, cfg.distribution, cfg.seed, 3, cfg.envelope_samples)
+    np.testing.assert_array_equal(kept["time"][0], time)
+    samples = cfg.scenario.n_steps // 2  # 500 steps: the largest divisor <= 500 // 200
+    assert time.size == samples and time[1] - time[0] == pytest.approx(2e-3)
+    for kind in ("nlga", "model"):
+        got = np.concatenate(kept[f"error.{kind}"])
+        assert got.shape == error[kind].shape == (3, samples)
+        np.testing.assert_allclose(got, error[kind], rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(np.concatenate(kept[f"ok.{kind}"]), ok[kind])
 
 
 def test_chunk_size_and_interruption_do_not_change_results(reference_dir, tmp_path):
@@ -99,7 +123,8 @@ def test_chunk_size_and_interruption_do_not_change_results(reference_dir, tmp_pa
         else:  # stated tolerance: 1e-12 relative (float64)
             np.testing.assert_allclose(b[name], col, rtol=1e-12, atol=0, err_msg=name)
     run = json.loads((out / "run.json").read_text())
-    assert run["resumed_chunks"] == 1 and run["runs_computed"] == 2
+    # 6 runs in chunks of at most 4: two chunks of 3 (balanced), one resumed
+    assert run["resumed_chunks"] == 1 and run["runs_computed"] == 3 and run["chunk_size"] == 3
 
 
 @pytest.mark.slow
@@ -222,6 +247,41 @@ def test_wilson_and_quantile_intervals_against_closed_forms():
     assert 0.92 <= rate <= 0.99
     fit = stats.linear_fit(np.arange(10.0), 2 + 3 * np.arange(10.0))
     assert fit["slope"] == pytest.approx(3) and fit["intercept"] == pytest.approx(2)
+
+
+def test_batched_std_intervals_are_scipy_bootstrap_of_np_std_per_sample():
+    """describe_many batches the std bootstraps of equal-size samples and uses a one-pass std:
+    each interval is still scipy.stats.bootstrap of np.std on that sample alone."""
+    from scipy.stats import bootstrap
+
+    rng = np.random.default_rng(3)
+    samples = [rng.lognormal(-3, 0.3, size=500) for _ in range(3)] + [
+        rng.normal(5, 0.1, size=200),  # another size: another batch; mean >> std
+        np.full(7, 2.0),  # no spread: (0, 0)
+        np.array([1.0]),  # one run: no interval
+    ]
+    got = stats.describe_many(samples)
+    for x, d in zip(samples, got, strict=True):
+        alone = stats.describe(x)
+        assert {k: v for k, v in d.items() if k != "std_ci"} == {
+            k: v for k, v in alone.items() if k != "std_ci"
+        }
+        np.testing.assert_allclose(d["std_ci"], alone["std_ci"], rtol=1e-12, atol=0)
+        if x.size < 2 or np.ptp(x) == 0:
+            want = (0.0, 0.0) if x.size > 1 else (math.nan, math.nan)
+            np.testing.assert_equal(d["std_ci"], want)
+            continue
+        ref = bootstrap(
+            (x,),
+            lambda v, axis: np.std(v, ddof=1, axis=axis),
+            vectorized=True,
+            n_resamples=400,
+            method="percentile",
+            rng=np.random.default_rng(0),
+        ).confidence_interval
+        np.testing.assert_allclose(d["std_ci"], (ref.low, ref.high), rtol=1e-12, atol=0)
+        assert d["std_ci"][0] < np.std(x, ddof=1) < d["std_ci"][1]
+        assert d["median"] == np.median(x) and d["p95"] == np.quantile(x, 0.95)
 
 
 def test_sin_cos_matches_numpy():
