@@ -9,8 +9,10 @@ without the file writing).
     python benchmarks/montecarlo_throughput.py            # the goal: 10,000 runs
     python benchmarks/montecarlo_throughput.py --quick    # 1,000 runs x 5 s
 
-Then, unless ``--no-cli``, the same runs through ``python -m montecarlo`` end to end in each way
-of using the cores (one device; one device per core; ``--local-processes``), from ``run.json``.
+Then, unless ``--no-cli``, the issue-12 goal: ``jaxftc montecarlo --runs N --dtype float32`` as a
+user types it, timed from process start to exit (under 30 s for 10,000 runs on 2 cores, of
+which under 10 % and 3 s after the last chunk), in the default layout (one pinned process per
+core) and the others (``--local-processes 1``; one process with a device per core).
 
 Writes ``montecarlo_throughput.md`` and ``.json`` (machine, versions) in ``--out``.
 """
@@ -114,11 +116,22 @@ def main() -> int:
         "load_average": os.getloadavg(),
     }
     if not args.no_cli:
-        result["cli"] = cli_layouts(runs, duration, c, args.devices)
+        result["cli"] = cli_layouts(runs, duration, args.devices)
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "montecarlo_throughput.json", result)
     md = [
         "# Monte Carlo throughput",
+        "",
+        f"Machine: {result['machine']['cpu']}, {result['machine']['logical_cores']} logical "
+        f"cores; jax {result['versions'].get('jax')}; load average at the end "
+        f"{tuple(round(x, 2) for x in result['load_average'])}. Regenerate: "
+        "`python benchmarks/montecarlo_throughput.py`.",
+        "",
+    ]
+    if "cli" in result:
+        md += cli_markdown(result["cli"], runs, duration)
+    md += [
+        "## The engine alone (chunks only, one process, one XLA device per core)",
         "",
         f"- machine: {result['machine']['cpu']}, {result['machine']['logical_cores']} cores, "
         f"devices {len(engine.devices)}, load average at the end {result['load_average']}",
@@ -135,38 +148,48 @@ def main() -> int:
         f"the goal would take about {result['projected_s_for_goal_idle']:.1f} s",
         "",
     ]
-    if "cli" in result:
-        md += cli_markdown(result["cli"], runs, duration, c)
     (args.out / "montecarlo_throughput.md").write_text("\n".join(md))
     print("\n".join(md))
     print(json.dumps({k: result[k] for k in ("compile_s", "wall_s_after_compile", "steps_per_s")}))
     return 0
 
 
-def cli_layouts(runs: int, duration: float, chunk: int, cores: int) -> list[dict]:
-    """``python -m montecarlo`` end to end, float32, once per way of using the cores: the
-    default (one XLA device), one device per core in one process, and one pinned process per
-    core (``--local-processes``). Reads each run's ``run.json``; checks the runs agree."""
+GOAL_COMMAND_S = 30.0
+"""Issue 12: ``jaxftc montecarlo --runs 10000 --dtype float32``, no other flag, under 30 s of
+wall time from process start to exit on a 2-core machine, ..."""
+GOAL_TAIL_FRACTION = 0.10
+"""... of which what follows the last chunk (statistics, files, plots) under 10 % ..."""
+GOAL_TAIL_S = 3.0
+"""... and under 3 s at any size."""
+
+
+def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
+    """``jaxftc montecarlo --runs N --dtype float32`` as a user types it, timed from process
+    start to exit, once per layout: no layout flag (the default: one pinned process per core),
+    ``--local-processes 1`` (one process, one XLA device), and one process with one XLA device
+    per core. Reads each run's ``run.json`` for its parts; checks the runs agree."""
     import csv
     import subprocess
     import tempfile
 
     import numpy as np
 
-    base = [sys.executable, "-m", "montecarlo", "--runs", str(runs), "--chunk-size", str(chunk)]
-    base += ["--set", f"montecarlo.duration={duration}", "--dtype", "float32", "--no-progress"]
+    base = [sys.executable, "-m", "jaxftc", "montecarlo", "--runs", str(runs)]
+    if duration != 20.0:
+        base += ["--set", f"montecarlo.duration={duration}"]
+    base += ["--dtype", "float32", "--no-progress"]
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(
         f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
     )
     layouts = [
-        ("1 process, 1 XLA device (the default)", [], {}),
+        ("no layout flag (the default)", [], {}),
+        ("`--local-processes 1`: 1 process, 1 XLA device", ["--local-processes", "1"], {}),
         (
-            f"1 process, {cores} XLA devices",
-            [],
+            f"`--local-processes 1`, {cores} XLA devices",
+            ["--local-processes", "1"],
             {"XLA_FLAGS": f"{env['XLA_FLAGS']} --xla_force_host_platform_device_count={cores}"},
         ),
-        (f"{cores} processes pinned to one core each", ["--local-processes", str(cores)], {}),
     ]
     out, reference = [], None
     with tempfile.TemporaryDirectory() as tmp:
@@ -188,22 +211,26 @@ def cli_layouts(runs: int, duration: float, chunk: int, cores: int) -> list[dict
             values = np.array([[float(r[c]) for c in cols] for r in rows])
             if reference is None:
                 reference = values
-            print(f"[cli] {label}: compute {run['compute_s']:.1f} s", file=sys.stderr)
+            print(f"[cli] {label}: {wall:.1f} s start to exit", file=sys.stderr)
+            rel = np.abs(values - reference) / np.abs(reference)
             out.append(
                 dict(
                     layout=label,
-                    args=extra,
+                    command=" ".join(["jaxftc"] + base[3:] + extra),
                     env=env_extra,
+                    run_layout=run.get("layout"),
                     processes=run["processes"],
                     devices=len(run["devices"]),
+                    chunk_size=run["chunk_size"],
                     compile_s=run["compile_s"],
                     compute_s=run["compute_s"],
-                    wall_s=run["wall_s"],
-                    process_wall_s=wall,
+                    after_chunks_s=run["after_chunks_s"],
+                    after_chunks=run.get("after_chunks"),
+                    wall_s_in_run=run["wall_s"],
+                    command_s=wall,
+                    before_s=wall - run["wall_s"],
                     steps_per_s=run["closed_loop_steps_per_s"],
-                    max_rel_diff_tracking_rmse=float(
-                        np.max(rel := np.abs(values - reference) / np.abs(reference))
-                    ),
+                    max_rel_diff_tracking_rmse=float(np.max(rel)),
                     median_rel_diff_tracking_rmse=float(np.median(rel)),
                     runs_rel_diff_above_1e3=int(np.sum(rel.max(axis=1) > 1e-3)),
                     runs=len(rows),
@@ -212,33 +239,52 @@ def cli_layouts(runs: int, duration: float, chunk: int, cores: int) -> list[dict
     return out
 
 
-def cli_markdown(rows: list[dict], runs: int, duration: float, chunk: int) -> list[str]:
-    base = rows[0]["compute_s"]
+def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
+    first = rows[0]
+    goal = runs >= 10_000 and duration >= 20.0
+    tail = first["after_chunks_s"]
     lines = [
-        "## The CLI end to end",
+        "## The whole command, as a user runs it",
         "",
-        f"`python -m montecarlo --runs {runs} --set montecarlo.duration={duration:g} --dtype "
-        f"float32 --chunk-size {chunk}`, once per layout (compute: the chunks; wall: the whole "
-        "command including compilation, the envelope recording, the statistics and the plots, "
-        "from `run.json`).",
+        f"`{first['command']}`, timed from process start to exit (the default row: no flag "
+        "but the output directory), once per layout. Parts from `run.json`: before = start-up, "
+        "imports and validation before the run begins; compile = the chunk program; compute = "
+        "the chunks; tail = statistics, runs.csv, summary.json and the plots after the last "
+        "chunk.",
         "",
-        "| layout | compute (s) | steps/s | speed-up | wall (s) | tracking RMSEs vs the "
-        "default: median / max rel. diff. | runs differing by > 1e-3 |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    if goal:
+        ok = first["command_s"] < GOAL_COMMAND_S
+        tail_ok = tail < GOAL_TAIL_S and tail / first["command_s"] < GOAL_TAIL_FRACTION
+        lines += [
+            f"- **whole command {first['command_s']:.1f} s** (goal < {GOAL_COMMAND_S:g} s): "
+            f"{'PASS' if ok else 'FAIL'}",
+            f"- tail {tail:.2f} s = {tail / first['command_s']:.1%} of it (goal < "
+            f"{GOAL_TAIL_FRACTION:.0%} and < {GOAL_TAIL_S:g} s): {'PASS' if tail_ok else 'FAIL'}",
+            "",
+        ]
+    lines += [
+        "| layout | run.json layout | whole command (s) | before | build + compile | compute "
+        "| tail | steps/s (compute) | tracking RMSEs vs the default: median / max rel. diff. "
+        "| runs differing by > 1e-3 |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        setup = r["wall_s_in_run"] - r["compute_s"] - r["after_chunks_s"]
         lines.append(
-            f"| {r['layout']} | {r['compute_s']:.1f} | {r['steps_per_s']:.3g} | "
-            f"{base / r['compute_s']:.2f}x | {r['wall_s']:.1f} | "
+            f"| {r['layout']} | {r['run_layout']} | **{r['command_s']:.1f}** | "
+            f"{r['before_s']:.1f} | {setup:.1f} (compile {r['compile_s']:.1f}) | "
+            f"{r['compute_s']:.1f} | {r['after_chunks_s']:.2f} | {r['steps_per_s']:.3g} | "
             f"{r['median_rel_diff_tracking_rmse']:.1e} / {r['max_rel_diff_tracking_rmse']:.1e} | "
             f"{r['runs_rel_diff_above_1e3']} of {r['runs']} |"
         )
     lines += [
         "",
-        "In float32 the layouts compile to different kernels and round differently, and a few "
-        "runs depart (the likely cause, not checked run by run: a cart velocity within rounding "
-        "of zero takes the other branch of sign(v) at some sample). float64 layouts agree to "
-        "1e-12 (`tests/test_montecarlo.py`).",
+        "The default layout and `--local-processes 1` run the same one-device program and agree "
+        "bit for bit (`tests/test_montecarlo_multihost.py`, float32 and float64). Several XLA "
+        "devices in one process compile other kernels: in float32 a few runs round apart "
+        "(a velocity within rounding of zero takes the other branch of sign(v)); in float64 "
+        "they agree to 1e-12 (`tests/test_montecarlo.py`).",
         "",
     ]
     return lines
