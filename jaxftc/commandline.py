@@ -321,6 +321,47 @@ def enable_dtype(dtype: str) -> None:
         jax.config.update("jax_enable_x64", True)
 
 
+COMPILATION_CACHE_ENV = "JAXFTC_COMPILATION_CACHE"
+"""Environment variable: the directory of the persistent compilation cache, or ``off``."""
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the commands keep compiled XLA programs between runs: ``$JAXFTC_COMPILATION_CACHE``
+    (``off``, ``0`` or empty: nowhere), else ``$XDG_CACHE_HOME/jaxftc/xla`` (default
+    ``~/.cache/jaxftc/xla``)."""
+    value = os.environ.get(COMPILATION_CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "no", "false") else Path(value)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxftc" / "xla"
+
+
+def enable_compilation_cache(write: bool = True) -> Path | None:
+    """Keep the compiled programs of this run for the next one (JAX's persistent compilation
+    cache in :func:`compilation_cache_dir`): a command run again with the same configuration
+    loads its programs instead of compiling them (seconds each). Call before any JAX
+    computation. ``write=False``: read what is there, add nothing (processes that compile the
+    same program at the same time as one that writes it).
+
+    Returns:
+        The directory, or ``None`` when the cache is off or the directory cannot be made.
+    """
+    import jax
+
+    path = compilation_cache_dir()
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # a cache is an optimisation: without one, every program compiles
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # Every program (the build's small ones too); none written by a reader.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0 if write else 1e9)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0 if write else 2**62)
+    return path
+
+
 def tool_entries(warn: bool = True) -> list[tuple[str, Callable]]:
     """``(command name, add_parser)`` of the installed tools (group :data:`COMMANDS_GROUP`).
 

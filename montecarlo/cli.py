@@ -29,6 +29,7 @@ from jaxftc.commandline import (
     ArgumentParser,
     SafeInterrupts,
     add_scenario_options,
+    enable_compilation_cache,
     enable_dtype,
     load_scenario_args,
     output_directory,
@@ -310,6 +311,7 @@ def command(args) -> int:
             directory, "--resume" if resume else "--out", files=FILES, dirs=("chunks",)
         )
     enable_dtype(cfg.dtype)
+    enable_compilation_cache(write=not args.process_id)
     with SafeInterrupts("montecarlo") as interrupts:
         return _command_and_processes(args, cfg, directory, resume, interrupts)
 
@@ -321,6 +323,7 @@ def _work(args) -> int:
         _pin(int(cpu))
     cfg, directory, _ = resolve(args)
     enable_dtype(cfg.dtype)
+    enable_compilation_cache(write=False)  # the first process writes what all compile
     from .runner import work
 
     parent = int(os.environ.get("JAXFTC_PARENT_PID", "0"))

@@ -125,6 +125,11 @@ def test_montecarlo_interrupted_in_the_tail_after_100_percent_resumes(tmp_path):
         return "16/16" in "".join(err_seen)
 
     _wait_for(full, proc)
+    # The first progress line says the layout: two chunks, one process per core (up to two).
+    first = "".join(err_seen).splitlines()[0]
+    cores = min(len(os.sched_getaffinity(0)), 2)
+    layout = "2 processes pinned to one core each" if cores == 2 else "1 process, 1 XLA device"
+    assert first.startswith("montecarlo: 16 runs x 4 compensators, " + layout), first
     time.sleep(0.5)
     os.set_blocking(proc.stderr.fileno(), True)
     rc, err = _interrupt(proc)

@@ -234,6 +234,39 @@ def test_python_dash_m_and_jaxftc_entry_point_exit_2(tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
+def test_compiled_programs_are_kept_for_the_next_run(tmp_path):
+    """The persistent compilation cache: the first run writes its programs (the first process
+    only), a second run of the same configuration reads them and gives the same runs."""
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAXFTC_COMPILATION_CACHE"] = str(cache)
+    cmd = [sys.executable, "-m", "montecarlo", "--runs", "4", "--chunk-size", "2", "--no-progress"]
+    cmd += SHORT
+    for name in ("first", "second"):
+        proc = subprocess.run(
+            cmd + ["--out", str(tmp_path / name)],
+            env=env,
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert "Traceback" not in proc.stderr and "arning" not in proc.stderr, proc.stderr
+        if name == "first":
+            kept = sorted(p.name for p in cache.iterdir())
+            assert kept, "nothing written to the cache"
+    assert sorted(p.name for p in cache.iterdir()) == kept  # the second run added nothing
+    a = (tmp_path / "first" / "runs.csv").read_text()
+    assert a == (tmp_path / "second" / "runs.csv").read_text()
+    off = dict(env, JAXFTC_COMPILATION_CACHE="off")
+    proc = subprocess.run(
+        cmd + ["--out", str(tmp_path / "off")], env=off, cwd=ROOT, capture_output=True, timeout=300
+    )
+    assert proc.returncode == 0 and sorted(p.name for p in cache.iterdir()) == kept
+
+
 def test_wilson_and_quantile_intervals_against_closed_forms():
     z = stats.Z95
     lo, hi = stats.wilson(0, 10)
