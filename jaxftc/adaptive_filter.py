@@ -139,27 +139,39 @@ def update(
         The state at the next sample.
     """
     # Filters from the previous sample to this one (nothing to do at the first sample).
-    c = coeffs
-    go = state.started
-    m1f = state.m1_filtered + go * ((c.decay - 1.0) * state.m1_filtered + c.gain * state.last_m1)
-    m2f = state.m2_filtered + go * ((c.decay - 1.0) * state.m2_filtered + c.gain * state.last_m2)
-    yf = state.output_filtered + go * (
-        (c.decay - 1.0) * state.output_filtered
-        + c.gain * state.last_output
-        + c.ramp_gain * (output - state.last_output)
+    m1f, m2f, yf, cov_next, fhat_next = _advance(
+        (state.m1_filtered, state.m2_filtered, state.output_filtered),
+        state.covariance,
+        state.fault_estimate,
+        (state.last_output, state.last_m1, state.last_m2),
+        output,
+        coeffs,
+        state.started,
+        _one_minus_exp_over,
     )
-    cov, fhat = state.covariance, state.fault_estimate
-    n2 = 1.0 + m1f**2
-    eps = (output - m1f * fhat - m2f - coeffs.bandwidth * yf) / n2
-    rate = cov * m1f**2 / n2
-    fhat_next = fhat + coeffs.sample_time * _one_minus_exp_over(rate * coeffs.sample_time) * (
-        cov * eps * m1f
-    )
-    cov_next = cov * coeffs.growth / (1.0 + (m1f**2 / n2) * cov * coeffs.growth_integral)
-    cov_next = jnp.minimum(cov_next, coeffs.max_covariance)
     return FilterState(
         m1f, m2f, yf, cov_next, fhat_next, m1, m2, output, jnp.ones_like(state.started)
     )
+
+
+def _advance(filtered, cov, fhat, last, output, c: FilterCoefficients, go, one_minus_exp_over):
+    """The recursion of :func:`update` on its five quantities: the filtered ``(M1, M2, y)``
+    advanced by ``go`` (0 at the first sample, else 1: ``go * x`` with ``go = 1`` is exact) from
+    the previous sample's ``last = (y, M1, M2)``, then ``P`` and ``fhat``; returns
+    ``(m1f, m2f, yf, P_next, fhat_next)``."""
+    m1f, m2f, yf = filtered
+    last_output, last_m1, last_m2 = last
+    m1f = m1f + go * ((c.decay - 1.0) * m1f + c.gain * last_m1)
+    m2f = m2f + go * ((c.decay - 1.0) * m2f + c.gain * last_m2)
+    yf = yf + go * (
+        (c.decay - 1.0) * yf + c.gain * last_output + c.ramp_gain * (output - last_output)
+    )
+    n2 = 1.0 + m1f**2
+    eps = (output - m1f * fhat - m2f - c.bandwidth * yf) / n2
+    rate = cov * m1f**2 / n2
+    fhat_next = fhat + c.sample_time * one_minus_exp_over(rate * c.sample_time) * (cov * eps * m1f)
+    cov_next = cov * c.growth / (1.0 + (m1f**2 / n2) * cov * c.growth_integral)
+    return m1f, m2f, yf, jnp.minimum(cov_next, c.max_covariance), fhat_next
 
 
 def friction_estimate(state: FilterState) -> Array:
@@ -210,23 +222,10 @@ def _step_started(
     """:func:`update` after the first sample (``started = 1``), on the lean state
     ``(m1f, m2f, yf, P, fhat)``; ``last`` is the previous sample's ``(y, M1, M2)``.
 
-    The same expressions as :func:`update` (``go * x`` with ``go = 1`` is exact), except
+    The same expressions as :func:`update` (:func:`_advance` with ``go = 1``), except
     ``(1 - exp(-z)) / z`` by :func:`_one_minus_exp_over_fast`."""
-    c = coeffs
     m1f, m2f, yf, cov, fhat = carry
-    last_output, last_m1, last_m2 = last
-    m1f = m1f + ((c.decay - 1.0) * m1f + c.gain * last_m1)
-    m2f = m2f + ((c.decay - 1.0) * m2f + c.gain * last_m2)
-    yf = yf + ((c.decay - 1.0) * yf + c.gain * last_output + c.ramp_gain * (output - last_output))
-    n2 = 1.0 + m1f**2
-    eps = (output - m1f * fhat - m2f - c.bandwidth * yf) / n2
-    rate = cov * m1f**2 / n2
-    fhat_next = fhat + c.sample_time * _one_minus_exp_over_fast(rate * c.sample_time) * (
-        cov * eps * m1f
-    )
-    cov_next = cov * c.growth / (1.0 + (m1f**2 / n2) * cov * c.growth_integral)
-    cov_next = jnp.minimum(cov_next, c.max_covariance)
-    return m1f, m2f, yf, cov_next, fhat_next
+    return _advance((m1f, m2f, yf), cov, fhat, last, output, coeffs, 1.0, _one_minus_exp_over_fast)
 
 
 def run_batch(
