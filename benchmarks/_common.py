@@ -196,20 +196,34 @@ def per_mode_line(title: str, per_mode: dict[str, dict[int, float]]) -> str:
 MODE_STYLES = {"default": "-", "fused-loop": "--", "one-core": ":"}
 
 
-def plot_modes(ax, results: dict, dtype: str, name: str, ndev: int) -> None:
-    """The ``rate_jax_1`` (and ``rate_jax_n``) curves of every mode of ``results[dtype, mode]``."""
+def plot_modes(
+    ax,
+    results: dict,
+    dtype: str,
+    name: str,
+    ndev: int,
+    key: str = "rate_jax",
+    markers: str = "os",
+    colors: tuple[str, str] = ("C0", "C2"),
+) -> None:
+    """The ``{key}_1`` (and ``{key}_n``) curves of every mode of ``results[dtype, mode]``."""
     for mode, style in MODE_STYLES.items():
         rs = results[dtype, mode]["rows"]
         ax.plot(
             [r["batch"] for r in rs],
-            [r["rate_jax_1"] for r in rs],
-            "o" + style,
-            c="C0",
+            [r[f"{key}_1"] for r in rs],
+            markers[0] + style,
+            c=colors[0],
             label=f"{name} 1 dev, {mode}",
         )
-        sh = [(r["batch"], r["rate_jax_n"]) for r in rs if r["rate_jax_n"]]
+        sh = [(r["batch"], r[f"{key}_n"]) for r in rs if r[f"{key}_n"]]
         if sh:
-            ax.plot(*zip(*sh, strict=True), "s" + style, c="C2", label=f"{name} {ndev} dev, {mode}")
+            ax.plot(
+                *zip(*sh, strict=True),
+                markers[1] + style,
+                c=colors[1],
+                label=f"{name} {ndev} dev, {mode}",
+            )
 
 
 def fmt(x: float, digits: int = 3) -> str:

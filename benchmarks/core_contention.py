@@ -85,7 +85,10 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=6, help="chunks timed per worker")
     p.add_argument("--out", type=Path, default=HERE / "results")
     args = p.parse_args()
-    from jaxftc.provenance import machine, versions, write_json
+    sys.path.insert(0, str(HERE))
+    import _common as cm
+
+    from jaxftc.provenance import write_json
 
     cpus = sorted(os.sched_getaffinity(0))
     alone = run(cpus[-1:], args.rounds)
@@ -99,19 +102,14 @@ def main() -> int:
         "speedup_ceiling": len(cpus) * med_alone / float(np.median(med_together)),
         "workers": {"alone": alone, "together": together},
         "chunk": CHUNK,
-        "machine": machine(),
-        "versions": versions(),
-        "load_average": os.getloadavg(),
+        **cm.provenance("float32"),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "core_contention.json", result)
     md = [
         "# Core contention: the Monte Carlo's chunk program, alone and on every core at once",
         "",
-        f"Machine: {result['machine']['cpu']}, {result['machine']['logical_cores']} logical "
-        f"cores; jax {result['versions'].get('jax')}; load average at the end "
-        f"{tuple(round(x, 2) for x in result['load_average'])}. Regenerate: "
-        "`python benchmarks/core_contention.py`.",
+        f"Machine: {cm.machine_line(result)}. Regenerate: `python benchmarks/core_contention.py`.",
         "",
         f"- one pinned process alone: **{med_alone:.1f} ns** per run-step (median of "
         f"{args.rounds} chunks of {CHUNK} runs x 4 compensators x 20 s, float32)",

@@ -440,23 +440,7 @@ def main(argv=None) -> int:
     fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
     for ax, dtype in zip(axs, ("float32", "float64"), strict=True):
         cm.plot_modes(ax, results, dtype, "vmap(run)", ndev)
-        for mode, style in cm.MODE_STYLES.items():
-            rs = results[dtype, mode]["rows"]
-            ax.plot(
-                [r["batch"] for r in rs],
-                [r["rate_fast_1"] for r in rs],
-                "D" + style,
-                c="C3",
-                label=f"run_batch 1 dev, {mode}",
-            )
-            sh = [(r["batch"], r["rate_fast_n"]) for r in rs if r["rate_fast_n"]]
-            if sh:
-                ax.plot(
-                    *zip(*sh, strict=True),
-                    "P" + style,
-                    c="C4",
-                    label=f"run_batch {ndev} dev, {mode}",
-                )
+        cm.plot_modes(ax, results, dtype, "run_batch", ndev, "rate_fast", "DP", ("C3", "C4"))
         rs = results[dtype, "default"]["rows"]
         ax.plot(
             [r["batch"] for r in rs], [r["rate_numpy"] for r in rs], "^-", c="C1", label="NumPy"

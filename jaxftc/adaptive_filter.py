@@ -211,23 +211,6 @@ def run(
     return estimates, final
 
 
-def _step_started(
-    carry: tuple[Array, ...],
-    output: Array,
-    m1: Array,
-    m2: Array,
-    last: tuple[Array, Array, Array],
-    coeffs: FilterCoefficients,
-) -> tuple[Array, ...]:
-    """:func:`update` after the first sample (``started = 1``), on the lean state
-    ``(m1f, m2f, yf, P, fhat)``; ``last`` is the previous sample's ``(y, M1, M2)``.
-
-    The same expressions as :func:`update` (:func:`_advance` with ``go = 1``), except
-    ``(1 - exp(-z)) / z`` by :func:`_one_minus_exp_over_fast`."""
-    m1f, m2f, yf, cov, fhat = carry
-    return _advance((m1f, m2f, yf), cov, fhat, last, output, coeffs, 1.0, _one_minus_exp_over_fast)
-
-
 def run_batch(
     params: FilterParams,
     output: Array,
@@ -288,11 +271,14 @@ def run_batch(
     carry = tuple(after_first[:5])
 
     def body(k, loop):
+        # update after the first sample (started = 1) on the lean state (m1f, m2f, yf, P, fhat),
+        # the previous sample's inputs read back from the arrays, and (1 - exp(-z)) / z fast.
         carry, estimates = loop
         estimates = jax.lax.dynamic_update_index_in_dim(estimates, -carry[4], k, 0)
-        now = [jax.lax.dynamic_index_in_dim(a, k, 0, keepdims=False) for a in (output, m1, m2)]
+        y = jax.lax.dynamic_index_in_dim(output, k, 0, keepdims=False)
         last = [jax.lax.dynamic_index_in_dim(a, k - 1, 0, keepdims=False) for a in (output, m1, m2)]
-        return _step_started(carry, *now, tuple(last), coeffs), estimates
+        step = _advance(carry[:3], *carry[3:], last, y, coeffs, 1.0, _one_minus_exp_over_fast)
+        return step, estimates
 
     estimates = jnp.zeros_like(output).at[0].set(first)
     carry, estimates = jax.lax.fori_loop(1, n, body, (carry, estimates))

@@ -354,24 +354,17 @@ def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
     processes = args.local_processes or default_processes(args)
     if processes > 1 and _backend_started():
         processes = 1
-    if processes > 1:
-        from . import store
-        from .runner import balanced_chunk
-
-        store.claim(directory, cfg, resume)
-        # No more processes than chunks left to compute.
-        chunk = balanced_chunk(cfg.runs, cfg.chunk_size)
-        n_chunks = -(-cfg.runs // chunk)
-        left = sum(
-            1
-            for k in range(n_chunks)
-            if store.load_chunk(directory, k, k * chunk, min((k + 1) * chunk, cfg.runs)) is None
-        )
-        processes = max(min(processes, left), 1)
     local = None
     if processes > 1:
         from . import store
+        from .runner import balanced_chunk, chunk_bounds
 
+        store.claim(directory, cfg, resume)
+        # No more processes than chunks left to compute.
+        bounds = chunk_bounds(cfg.runs, balanced_chunk(cfg.runs, cfg.chunk_size))
+        left = sum(not store.chunk_path(directory, k).exists() for k in range(len(bounds)))
+        processes = max(min(processes, left), 1)
+    if processes > 1:
         store.clear_claims(directory)
         local = LocalProcesses(directory, processes)
     try:

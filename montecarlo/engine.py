@@ -168,7 +168,7 @@ class Engine:
         self.envelope_runs = envelope_runs if self.envelope_kinds else 0
         self.envelope_every = decimation(loop.config.n_steps, envelope_samples)
         every = self.envelope_every if self.envelope_runs else None
-        columns = [self.compensators.index(k) for k in self.envelope_kinds]
+        columns = self._columns = [self.compensators.index(k) for k in self.envelope_kinds]
 
         def chunk(root_key, indices):
             draws, metrics, record = jax.vmap(
@@ -214,8 +214,7 @@ class Engine:
             time, error = record
             ok = status[:recorded] == STATUSES.index("ok")
             env = {"index": np.arange(start, start + recorded, dtype=np.int64), "time": time[0]}
-            for j, kind in enumerate(self.envelope_kinds):
-                col = self.compensators.index(kind)
+            for j, (kind, col) in enumerate(zip(self.envelope_kinds, self._columns, strict=True)):
                 env[f"error.{kind}"] = error[:recorded, j]
                 env[f"ok.{kind}"] = ok[:, col]
         return ChunkResult(

@@ -114,10 +114,10 @@ def run(
     if main:
         store.claim(directory, cfg, resume)
     t_start = time.perf_counter()
-    loop, engine = _engine(cfg)
+    engine = _engine(cfg)
     c, n = engine.chunk_size, cfg.runs
-    n_chunks = -(-n // c)
-    bounds = [(k * c, min((k + 1) * c, n)) for k in range(n_chunks)]
+    bounds = chunk_bounds(n, c)
+    n_chunks = len(bounds)
     results, missing = {}, []
     for k in range(n_chunks):
         got = store.load_chunk(directory, k, *bounds[k])
@@ -298,14 +298,19 @@ def balanced_chunk(runs: int, chunk_size: int) -> int:
     return -(-runs // -(-runs // chunk_size))
 
 
-def _engine(cfg: MonteCarloConfig) -> tuple[jaxftc.ClosedLoop, Engine]:
+def chunk_bounds(runs: int, chunk: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` of every chunk of ``chunk`` runs (the last one may be shorter)."""
+    return [(a, min(a + chunk, runs)) for a in range(0, runs, chunk)]
+
+
+def _engine(cfg: MonteCarloConfig) -> Engine:
     # Under jax.distributed, build's own small computations (LQR, design checks) stay local.
     with jax.default_device(jax.local_devices()[0]):
         loop = jaxftc.build(cfg.scenario)
         for kind in cfg.compensators:
             if kind in estimators.names():
                 estimators.check_channel(kind, loop.config.plant, loop.params.nominal)
-    engine = Engine(
+    return Engine(
         loop,
         cfg.distribution,
         cfg.seed,
@@ -314,7 +319,6 @@ def _engine(cfg: MonteCarloConfig) -> tuple[jaxftc.ClosedLoop, Engine]:
         envelope_runs=min(cfg.envelope_runs, cfg.runs),
         envelope_samples=cfg.envelope_samples,
     )
-    return loop, engine
 
 
 def _envelope(result, engine: Engine):
@@ -343,14 +347,11 @@ def work(
     """
     directory = Path(directory)
     check = check_interrupt or (lambda: None)
-    _, engine = _engine(cfg)
-    c, n = engine.chunk_size, cfg.runs
+    engine = _engine(cfg)
     computed = 0
-    for k in range(-(-n // c)):
-        if store.chunk_path(directory, k).exists() or not store.claim_chunk(directory, k):
-            continue
-        engine.compile()
-        store.save_chunk(directory, k, engine.run_chunk(k * c, min((k + 1) * c, n)))
-        computed += 1
-        check()
+    for k, bounds in enumerate(chunk_bounds(cfg.runs, engine.chunk_size)):
+        if store.claim_chunk(directory, k):
+            store.save_chunk(directory, k, engine.run_chunk(*bounds))
+            computed += 1
+            check()
     return computed

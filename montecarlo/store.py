@@ -66,26 +66,28 @@ def chunk_path(directory: Path, k: int) -> Path:
 
 
 def claim_chunk(directory: Path, k: int) -> bool:
-    """Claim chunk ``k`` for this process: ``True`` when no other process has (its claim file
-    is created atomically, ``O_EXCL``) and the chunk is not already on disk."""
-    path = chunk_path(directory, k).with_suffix(".claim")
+    """Claim chunk ``k`` for this process: ``True`` when the chunk is not on disk and no other
+    process has claimed it (its claim file is created atomically, ``O_EXCL``). A claim made
+    just as another process saved the chunk is dropped again."""
+    done = chunk_path(directory, k)
+    if done.exists():
+        return False
+    path = done.with_suffix(".claim")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
     except FileExistsError:
         return False
-    return not chunk_path(directory, k).exists()
+    if done.exists():  # saved (and its claim dropped) between the two checks
+        path.unlink(missing_ok=True)
+        return False
+    return True
 
 
 def clear_claims(directory: Path) -> None:
     """Remove every claim (those an interrupted run left): before the processes start."""
     for path in (Path(directory) / "chunks").glob("c*.claim"):
         path.unlink(missing_ok=True)
-
-
-def chunks_done(directory: Path) -> int:
-    """How many chunk files are on disk (progress of the processes that share them)."""
-    return sum(1 for _ in (Path(directory) / "chunks").glob("c*.npz"))
 
 
 def save_chunk(directory: Path, k: int, result: ChunkResult) -> None:
