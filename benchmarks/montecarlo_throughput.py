@@ -182,6 +182,8 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
     env["XLA_FLAGS"] = " ".join(
         f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
     )
+    # Each layout's first run with an empty compilation cache (a user's first run), then the
+    # default once more with the cache it wrote (a run repeated).
     layouts = [
         ("no layout flag (the default)", [], {}),
         ("`--local-processes 1`: 1 process, 1 XLA device", ["--local-processes", "1"], {}),
@@ -190,15 +192,17 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
             ["--local-processes", "1"],
             {"XLA_FLAGS": f"{env['XLA_FLAGS']} --xla_force_host_platform_device_count={cores}"},
         ),
+        ("no layout flag, run again (compilation cache warm)", [], {}),
     ]
     out, reference = [], None
     with tempfile.TemporaryDirectory() as tmp:
         for k, (label, extra, env_extra) in enumerate(layouts):
             d = Path(tmp) / str(k)
+            cache = Path(tmp) / f"cache{0 if k == len(layouts) - 1 else k}"
             t0 = time.perf_counter()
             subprocess.run(
                 base + extra + ["--out", str(d)],
-                env={**env, **env_extra},
+                env={**env, **env_extra, "JAXFTC_COMPILATION_CACHE": str(cache)},
                 check=True,
                 stdout=subprocess.DEVNULL,
                 cwd=HERE.parent,
@@ -247,10 +251,11 @@ def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
         "## The whole command, as a user runs it",
         "",
         f"`{first['command']}`, timed from process start to exit (the default row: no flag "
-        "but the output directory), once per layout. Parts from `run.json`: before = start-up, "
-        "imports and validation before the run begins; compile = the chunk program; compute = "
-        "the chunks; tail = statistics, runs.csv, summary.json and the plots after the last "
-        "chunk.",
+        "but the output directory), once per layout with an empty compilation cache (a first "
+        "run), then the default again with the cache it left (a repeated run). Parts from "
+        "`run.json`: before = start-up, imports and validation before the run begins; "
+        "compile = the chunk program; compute = the chunks; tail = statistics, runs.csv, "
+        "summary.json and the plots after the last chunk.",
         "",
     ]
     if goal:
