@@ -21,10 +21,9 @@ machine only.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 
+from jaxftc import layout
 from jaxftc.commandline import (
     ArgumentParser,
     SafeInterrupts,
@@ -137,12 +136,6 @@ def resolve(args) -> tuple[_config.MonteCarloConfig, str, bool]:
     return cfg, args.resume or args.out or DEFAULT_OUT, bool(args.resume)
 
 
-def _usable_cpus() -> list[int]:
-    if hasattr(os, "sched_getaffinity"):
-        return sorted(os.sched_getaffinity(0))
-    return list(range(os.cpu_count() or 1))
-
-
 def check_distributed(args) -> None:
     """Validate ``--coordinator``, ``--num-processes`` and ``--process-id`` (ScenarioError)."""
     from jaxftc import ScenarioError
@@ -177,32 +170,7 @@ def check_local_processes(args) -> None:
             f"--local-processes {n}: starts its own processes; not with --coordinator, "
             "--num-processes or --process-id"
         )
-    cpus = _usable_cpus()
-    if n < 1 or n > len(cpus):
-        raise ScenarioError(
-            f"--local-processes = {n}: must be an integer from 1 to {len(cpus)} "
-            "(the cores this process may use)"
-        )
-
-
-def default_processes(args) -> int:
-    """How many local processes share the chunks when ``--local-processes`` is not given: one
-    per usable core on a CPU-only JAX; 1 under ``--coordinator``, where ``XLA_FLAGS`` sets a
-    host device count, where ``JAX_PLATFORMS`` names another platform, or where a JAX plugin
-    for an accelerator is installed."""
-    if args.coordinator or args.num_processes is not None:
-        return 1
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return 1
-    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
-    if platforms and platforms != "cpu":
-        return 1
-    if not platforms:
-        from importlib import metadata, util
-
-        if metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None:
-            return 1
-    return len(_usable_cpus())
+    layout.check_count("--local-processes", n)
 
 
 def worker_argv(directory: str, worker: int) -> list[str]:
@@ -211,88 +179,6 @@ def worker_argv(directory: str, worker: int) -> list[str]:
         "--worker",
         str(worker),
     ]
-
-
-def _pin(cpu: int) -> None:
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {cpu})
-
-
-class LocalProcesses:
-    """Processes ``1 .. P-1`` of a run that share its chunks (``--worker I``), each pinned to
-    its own core by itself; this one is process 0, pinned to the first core. Must start before
-    JAX starts its backend here. Each one's stderr goes to a temporary file, shown when it
-    fails. They run in sessions of their own, so that Ctrl-C reaches this process alone: it
-    asks them to stop (:meth:`stop`); and each stops by itself, after its current chunk,
-    when this process is gone."""
-
-    def __init__(self, directory, processes: int):
-        import tempfile
-
-        self.usable = _usable_cpus()
-        self.cpus = self.usable[:processes]
-        env = dict(os.environ)
-        env["XLA_FLAGS"] = " ".join(
-            f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
-        )
-        env["JAX_NUM_CPU_DEVICES"] = "1"
-        env["JAXFTC_PARENT_PID"] = str(os.getpid())
-        self.logs, self.children = [], []
-        for i in range(1, processes):
-            log = tempfile.TemporaryFile()
-            env["JAXFTC_PIN_CPU"] = str(self.cpus[i])
-            self.children.append(
-                subprocess.Popen(
-                    worker_argv(directory, i),
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=log,
-                    # A terminal's Ctrl-C reaches this process only; it stops the others
-                    # itself (stop), once each.
-                    start_new_session=True,
-                )
-            )
-            self.logs.append(log)
-        _pin(self.cpus[0])
-        import jax
-
-        jax.config.update("jax_num_cpu_devices", 1)
-
-    def release(self) -> None:
-        """Let this process use every usable core again (the others have exited)."""
-        if hasattr(os, "sched_setaffinity"):
-            os.sched_setaffinity(0, set(self.usable))
-
-    def running(self) -> bool:
-        return any(c.poll() is None for c in self.children)
-
-    def stop(self, timeout: float = 60.0) -> None:
-        """Ask the others to stop after their current chunk (SIGINT); kill those that have
-        not after ``timeout`` seconds."""
-        import signal
-        import time
-
-        for c in self.children:
-            if c.poll() is None:
-                c.send_signal(signal.SIGINT)
-        end = time.monotonic() + timeout
-        for c in self.children:
-            try:
-                c.wait(max(end - time.monotonic(), 0.1))
-            except subprocess.TimeoutExpired:
-                c.kill()
-                c.wait()
-
-    def failures(self) -> list[str]:
-        """One line per process that did not exit 0: its code and last line of stderr."""
-        out = []
-        for i, (c, log) in enumerate(zip(self.children, self.logs, strict=True), start=1):
-            code = c.wait()
-            if code:
-                log.seek(0)
-                lines = log.read().decode(errors="replace").strip().splitlines()
-                out.append(f"process {i} exited with {code}" + (f": {lines[-1]}" if lines else ""))
-        return out
 
 
 def command(args) -> int:
@@ -318,19 +204,15 @@ def command(args) -> int:
 
 def _work(args) -> int:
     """A local process started by another (``--worker I``): compute unclaimed chunks."""
-    cpu = os.environ.get("JAXFTC_PIN_CPU")
-    if cpu is not None:
-        _pin(int(cpu))
+    layout.pin_worker()
     cfg, directory, _ = resolve(args)
     enable_dtype(cfg.dtype)
     enable_compilation_cache(write=False)  # the first process writes what all compile
     from .runner import work
 
-    parent = int(os.environ.get("JAXFTC_PARENT_PID", "0"))
-
     def check():
         interrupts.check()
-        if parent and os.getppid() != parent:  # the first process is gone: stop
+        if layout.parent_gone():  # the first process is gone: stop
             raise KeyboardInterrupt
 
     with SafeInterrupts("montecarlo") as interrupts:
@@ -338,21 +220,10 @@ def _work(args) -> int:
     return 0
 
 
-def _backend_started() -> bool:
-    """Whether JAX has started its backend in this process (the command was called from a
-    program that already computed with JAX): then it cannot be given one device per core, and
-    the run stays in this process."""
-    try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
-        return False
-
-
 def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
-    processes = args.local_processes or default_processes(args)
-    if processes > 1 and _backend_started():
+    coordinated = bool(args.coordinator) or args.num_processes is not None
+    processes = args.local_processes or layout.default_processes(coordinated)
+    if processes > 1 and layout.backend_started():
         processes = 1
     local = None
     if processes > 1:
@@ -366,7 +237,7 @@ def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
         processes = max(min(processes, left), 1)
     if processes > 1:
         store.clear_claims(directory)
-        local = LocalProcesses(directory, processes)
+        local = layout.LocalProcesses(lambda i: worker_argv(directory, i), processes)
     try:
         status = _command(args, cfg, directory, resume, interrupts.check, local, processes)
     except BaseException:

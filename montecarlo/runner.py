@@ -12,6 +12,7 @@ import jax
 
 import jaxftc
 from jaxftc import estimators
+from jaxftc.layout import layout_text
 from jaxftc.provenance import record, write_json
 
 from . import report, store
@@ -63,13 +64,6 @@ def check_resources(cfg: MonteCarloConfig, n_devices: int = 1, processes: int = 
             f"montecarlo.runs = {n} with chunk_size = {chunk}: more run indices than a Monte "
             f"Carlo has ({MAX_RUNS}: they are 32-bit); lower --runs or --chunk-size"
         )
-
-
-def layout_text(processes: int, devices: int) -> str:
-    """The process layout in words, as the first progress line and ``run.json`` say it."""
-    if processes > 1:
-        return f"{processes} processes pinned to one core each, 1 XLA device each"
-    return f"1 process, {devices} XLA device{'s' if devices > 1 else ''}"
 
 
 def run(

@@ -1,0 +1,190 @@
+"""The local process layout of jaxftc's commands: one pinned process per usable core.
+
+On XLA:CPU one process per core, each pinned to its core (``sched_setaffinity``) with one XLA
+CPU device, is the fastest way to use several cores for jaxftc's work (many small kernels per
+rollout step: a thread pool's hand-offs cost more than they save;
+``benchmarks/montecarlo_throughput.py`` measures the layouts). The first process starts the
+others (:class:`LocalProcesses`) and they share the work through claim files in the output
+directory (``jaxftc montecarlo``: chunks; ``jaxftc compare``: jobs). Every process runs the
+same one-device programs, so the layout does not change a result.
+
+The default is one process wherever that layout cannot be had or is not known to be faster
+(:func:`default_processes`).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Callable
+
+_BEFORE_PIN: list[int] | None = None  # the usable CPUs before pin_first pinned this process
+
+
+def usable_cpus() -> list[int]:
+    """The logical CPUs this process may run on (before :func:`pin_first`, if it ran)."""
+    if _BEFORE_PIN is not None:
+        return list(_BEFORE_PIN)
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def pin(cpu: int) -> None:
+    """Run this process on logical CPU ``cpu`` only (where the OS can)."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})
+
+
+def backend_started() -> bool:
+    """Whether JAX has started its backend in this process (the command was called from a
+    program that already computed with JAX): then it cannot be given one device per core, and
+    the work stays in this process."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+        return False
+
+
+def default_processes(coordinated: bool = False) -> int:
+    """How many local processes share the work when the user did not say: one per usable core
+    on a CPU-only JAX; 1 under ``jax.distributed`` (``coordinated``), where ``XLA_FLAGS`` sets a
+    host device count, where ``JAX_PLATFORMS`` names another platform, where a JAX plugin for
+    an accelerator is installed, or where JAX has already started in this process."""
+    if coordinated or backend_started():
+        return 1
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return 1
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms and platforms != "cpu":
+        return 1
+    if not platforms:
+        from importlib import metadata, util
+
+        if metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None:
+            return 1
+    return len(usable_cpus())
+
+
+def check_count(flag: str, n: int | None) -> None:
+    """Refuse a process count outside 1 .. usable cores (ScenarioError naming ``flag``)."""
+    if n is None:
+        return
+    cpus = usable_cpus()
+    if n < 1 or n > len(cpus):
+        from .scenario import ScenarioError
+
+        raise ScenarioError(
+            f"{flag} = {n}: must be an integer from 1 to {len(cpus)} "
+            "(the cores this process may use)"
+        )
+
+
+def pin_first() -> None:
+    """Make this process the first of the layout: pinned to the first usable core, one XLA CPU
+    device. Must run before JAX starts its backend here."""
+    global _BEFORE_PIN
+    cpus = usable_cpus()
+    pin(cpus[0])
+    _BEFORE_PIN = cpus
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", 1)
+
+
+def pin_worker() -> None:
+    """In a process :class:`LocalProcesses` started: pin it to the core it was given."""
+    cpu = os.environ.get("JAXFTC_PIN_CPU")
+    if cpu is not None:
+        pin(int(cpu))
+
+
+def parent_gone() -> bool:
+    """In a process :class:`LocalProcesses` started: whether the first process has exited."""
+    parent = int(os.environ.get("JAXFTC_PARENT_PID", "0"))
+    return bool(parent) and os.getppid() != parent
+
+
+class LocalProcesses:
+    """Processes ``1 .. P-1`` of a layout (``argv_of(i)`` is process ``i``'s command line),
+    each pinned to its own core by itself (:func:`pin_worker`); this one is process 0, pinned
+    to the first core (:func:`pin_first`, unless done already). Must start before JAX starts its
+    backend here, or after :func:`pin_first`. Each one's stderr goes to a temporary file, shown
+    when it fails. They run in sessions of their own, so that Ctrl-C reaches this process
+    alone: it asks them to stop (:meth:`stop`); and each stops by itself, after its current
+    piece of work, when this process is gone (:func:`parent_gone`)."""
+
+    def __init__(self, argv_of: Callable[[int], list[str]], processes: int):
+        import tempfile
+
+        self.usable = usable_cpus()
+        self.cpus = self.usable[:processes]
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = " ".join(
+            f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
+        )
+        env["JAX_NUM_CPU_DEVICES"] = "1"
+        env["JAXFTC_PARENT_PID"] = str(os.getpid())
+        self.logs, self.children = [], []
+        for i in range(1, processes):
+            log = tempfile.TemporaryFile()
+            env["JAXFTC_PIN_CPU"] = str(self.cpus[i])
+            self.children.append(
+                subprocess.Popen(
+                    argv_of(i),
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=log,
+                    # A terminal's Ctrl-C reaches this process only; it stops the others
+                    # itself (stop), once each.
+                    start_new_session=True,
+                )
+            )
+            self.logs.append(log)
+        if not backend_started():
+            pin_first()
+
+    def release(self) -> None:
+        """Let this process use every usable core again (the others have exited)."""
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, set(self.usable))
+
+    def running(self) -> bool:
+        return any(c.poll() is None for c in self.children)
+
+    def stop(self, timeout: float = 60.0) -> None:
+        """Ask the others to stop after their current piece of work (SIGINT); kill those that
+        have not after ``timeout`` seconds."""
+        import signal
+        import time
+
+        for c in self.children:
+            if c.poll() is None:
+                c.send_signal(signal.SIGINT)
+        end = time.monotonic() + timeout
+        for c in self.children:
+            try:
+                c.wait(max(end - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                c.kill()
+                c.wait()
+
+    def failures(self) -> list[str]:
+        """One line per process that did not exit 0: its code and last line of stderr."""
+        out = []
+        for i, (c, log) in enumerate(zip(self.children, self.logs, strict=True), start=1):
+            code = c.wait()
+            if code:
+                log.seek(0)
+                lines = log.read().decode(errors="replace").strip().splitlines()
+                out.append(f"process {i} exited with {code}" + (f": {lines[-1]}" if lines else ""))
+        return out
+
+
+def layout_text(processes: int, devices: int) -> str:
+    """The layout in words (first progress line, ``run.json``)."""
+    if processes > 1:
+        return f"{processes} processes pinned to one core each, 1 XLA device each"
+    return f"1 process, {devices} XLA device{'s' if devices > 1 else ''}"
