@@ -70,6 +70,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the comparison in DIR")
     p.add_argument("--json", action="store_true", help="print leaderboard.json on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--local-processes",
+        type=int,
+        default=None,
+        metavar="P",
+        help="processes sharing the jobs, one pinned to each core (default: one per usable "
+        "core on a CPU-only JAX, else 1; 1: this process only)",
+    )
+    # A process started by another to share its jobs (jaxftc.layout).
+    p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
 
 
 def add_parser(subparsers) -> None:
@@ -188,13 +198,65 @@ def _sets_dtype(args) -> bool:
     return False
 
 
+def worker_argv(args, directory: str, worker: int) -> list[str]:
+    """The command line of local process ``worker``: this comparison, in ``directory``."""
+    argv = [sys.executable, "-m", "compare"]
+    if args.config:
+        argv += ["--config", str(args.config)]
+    for o in args.overrides:
+        argv += ["--set", o]
+    for plant in args.plant or ():
+        argv += ["--plant", plant]
+    for flag, value in (
+        ("--estimators", args.estimators),
+        ("--tune-steps", args.tune_steps),
+        ("--batch", args.batch),
+        ("--runs", args.runs),
+        ("--seed", args.seed),
+        ("--objective", args.objective),
+        ("--dtype", args.dtype),
+    ):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv + ["--resume", str(directory), "--no-progress", "--worker", str(worker)]
+
+
 def command(args) -> int:
+    """Validate, then run. By default the jobs are shared by one pinned process per usable
+    core (:mod:`jaxftc.layout`; this one is the first and writes the leaderboard): started
+    here, each claims whole jobs (a tuning, a Monte Carlo) through files in ``DIR/claims``."""
+    from jaxftc import layout
+
+    if args.worker is not None:
+        layout.pin_worker()
+        processes = 1
+    else:
+        layout.check_count("--local-processes", args.local_processes)
+        processes = args.local_processes or layout.default_processes()
+        if layout.backend_started():  # called from a program already computing with JAX
+            processes = 1
+        if processes > 1:
+            layout.pin_first()  # before resolve starts JAX: one device, on the first core
     cfg, scenarios, mc_tables, directory, resume, tables = resolve(args)
     out = output_directory(directory, "--resume" if resume else "--out")
     dtypes = {s.simulation.dtype for s in scenarios.values()}
     for d in dtypes:
         enable_dtype(d)
+    if args.worker is not None:
+        from .run import claim, work
+
+        claim(Path(out), cfg, tables, resume=True)
+
+        def check():
+            if layout.parent_gone():  # the first process is gone: stop
+                raise KeyboardInterrupt
+
+        work(cfg, scenarios, mc_tables, out, args.worker, check=check)
+        return 0
     from .run import compare
+
+    def start_others(n: int):
+        return layout.LocalProcesses(lambda i: worker_argv(args, out, i), n)
 
     board = compare(
         cfg,
@@ -204,6 +266,8 @@ def command(args) -> int:
         resume=resume,
         progress=not args.no_progress,
         tables=tables,
+        processes=processes,
+        start_others=start_others if processes > 1 else None,
     )
     if args.json:
         print(Path(out, "leaderboard.json").read_text(), end="")

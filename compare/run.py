@@ -25,12 +25,15 @@ A job whose output is complete is not recomputed: after an interruption, the sam
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
+
+import jax
 
 import jaxftc
 from jaxftc import ScenarioError, estimators
@@ -135,6 +138,265 @@ def identity_toml(cfg: CompareConfig, tables: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+VARIANTS = ("default", "tuned")
+"""The held-out Monte Carlos of each plant: every estimator at its defaults, then tuned."""
+
+
+class Job(NamedTuple):
+    """One piece of a comparison: tune ``what`` (an estimator) or run the Monte Carlo of
+    ``what`` (a variant of :data:`VARIANTS`) on ``plant``."""
+
+    plant: str
+    stage: str  # "tune" or "montecarlo"
+    what: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.plant}.{self.stage}.{self.what}"
+
+
+def jobs(cfg: CompareConfig) -> list[Job]:
+    """Every job, in the order the processes take them: a plant's Monte Carlos (which need all
+    of its tunings) after the next plant's tunings, so that they are rarely waited for."""
+    tune = {p: [Job(p, "tune", k) for k in cfg.estimators] for p in cfg.plants}
+    mc = {p: [Job(p, "montecarlo", v) for v in VARIANTS] for p in cfg.plants}
+    order: list[Job] = []
+    for i, plant in enumerate(cfg.plants):
+        order += tune[plant]
+        if i:
+            order += mc[cfg.plants[i - 1]]
+    return order + mc[cfg.plants[-1]]
+
+
+class _Comparison:
+    """The jobs of one comparison in ``directory``: which are done (on disk), running them,
+    and claiming them (a claim file per job, created atomically, holding the claimer's pid)
+    when several processes share them."""
+
+    def __init__(self, cfg, scenarios, montecarlo_table, directory: Path, process: int):
+        import montecarlo
+
+        self.cfg, self.directory, self.process = cfg, directory, process
+        self.table = montecarlo_table
+        self.jobs = jobs(cfg)
+        self.base, self.dist = {}, {}
+        for plant in cfg.plants:
+            mc_scenario, self.dist[plant] = montecarlo.monte_carlo_scenario(
+                scenarios[plant], montecarlo_table.get(plant)
+            )
+            self.base[plant] = base_scenario(mc_scenario)
+
+    def output(self, job: Job) -> Path:
+        return (
+            self.directory / job.plant / job.stage / job.what
+            if job.stage == "tune"
+            else (self.directory / job.plant / job.what)
+        )
+
+    def report(self, job: Job) -> dict | None:
+        """A tuning job's ``tuned.json`` (``None`` while not written); raises the tuning's
+        :class:`tuning.TuningFailed` where it failed at the starting values."""
+        path = self.output(job) / "tuned.json"
+        if not path.exists():
+            return None
+        report = json.loads(path.read_text())
+        if report.get("tuned") is None and report.get("failure"):
+            from tuning import TuningFailed
+
+            raise TuningFailed(report["failure"])
+        return report
+
+    def done(self, job: Job) -> bool:
+        if job.stage == "tune":
+            return self.report(job) is not None
+        out = self.output(job)
+        return (out / "summary.json").exists() and (out / "runs.csv").exists()
+
+    def blocked(self, job: Job) -> bool:
+        """A Monte Carlo whose plant has a tuning not done yet."""
+        return job.stage == "montecarlo" and not all(
+            self.done(Job(job.plant, "tune", k)) for k in self.cfg.estimators
+        )
+
+    # Claims: DIR/claims/<job>.claim (O_EXCL), removed when the job is done.
+    def _claim_path(self, job: Job) -> Path:
+        return self.directory / "claims" / f"{job.name}.claim"
+
+    def claim(self, job: Job) -> bool:
+        path = self._claim_path(job)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        if self.done(job):  # finished (and its claim dropped) between the two checks
+            path.unlink(missing_ok=True)
+            return False
+        return True
+
+    def held_elsewhere(self, job: Job) -> bool:
+        """Whether another live process holds ``job``'s claim."""
+        try:
+            pid = int(self._claim_path(job).read_text() or 0)
+        except (OSError, ValueError):
+            return False
+        if not pid or pid == os.getpid():
+            return False
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # pragma: no cover - a process of another user
+            return True
+        return True
+
+    def clear_claims(self) -> None:
+        for path in (self.directory / "claims").glob("*.claim"):
+            path.unlink(missing_ok=True)
+
+    def run(self, job: Job) -> None:
+        """Compute ``job`` and record how long it took (``DIR/jobs/<job>.json``)."""
+        t0 = time.perf_counter()
+        if job.stage == "tune":
+            self._tune(job)
+        else:
+            self._montecarlo(job)
+        write_json(
+            self.directory / "jobs" / f"{job.name}.json",
+            {"seconds": time.perf_counter() - t0, "process": self.process, "pid": os.getpid()},
+        )
+        self._claim_path(job).unlink(missing_ok=True)
+
+    def _tune(self, job: Job) -> None:
+        import tuning
+
+        cfg, base = self.cfg, self.base[job.plant]
+        config = tuning.TuningConfig(
+            params=tuned_gains(job.what, base),
+            objective=cfg.objective,
+            steps=cfg.tune_steps,
+            batch=cfg.batch,
+            heldout_batch=cfg.batch,
+            seed=cfg.seed,
+            heldout_seed=cfg.heldout_seed,
+            learning_rate=cfg.learning_rate,
+            bound_factor=cfg.bound_factor,
+            grid=0,
+        )
+        scenario = base.with_overrides({"compensator.kind": job.what})
+        tuning.tune(
+            scenario,
+            config,
+            self.dist[job.plant],
+            self.output(job),
+            log=None,
+            record=record(scenario, seed=cfg.seed),
+        )
+
+    def tuned(self, plant: str) -> dict[str, dict[str, float]]:
+        """Each estimator's tuned gains on ``plant`` (its tunings must be done)."""
+        return {k: self.report(Job(plant, "tune", k))["tuned"] for k in self.cfg.estimators}
+
+    def _montecarlo(self, job: Job) -> None:
+        import montecarlo
+
+        base = self.base[job.plant]
+        if job.what == "tuned":
+            overrides = {k: v for g in self.tuned(job.plant).values() for k, v in g.items()}
+            scenario = base.with_overrides(overrides)
+        else:
+            scenario = base
+        table = dict(self.table.get(job.plant) or {})
+        table.update(
+            runs=self.cfg.runs,
+            seed=self.cfg.heldout_seed,
+            compensators=list(self.cfg.kinds),
+            envelope_runs=0,
+        )
+        mc = montecarlo.from_tables(scenario, table)
+        mdir = self.output(job)
+        montecarlo.run(mc, mdir, resume=(mdir / "config.toml").exists(), progress=False)
+
+    def line(self, job: Job) -> str:
+        """What a finished job found, in one line."""
+        took = self.directory / "jobs" / f"{job.name}.json"
+        tail = ""
+        if took.exists():
+            t = json.loads(took.read_text())
+            who = f", process {t['process']}" if t.get("process") else ""
+            tail = f" [{t['seconds']:.0f} s{who}]"
+        if job.stage == "tune":
+            report = self.report(job)
+            h = report["evaluation"]["heldout_exact"]
+            gains = ", ".join(f"{k.split('.', 1)[1]} = {v:.4g}" for k, v in report["tuned"].items())
+            return (
+                f"{job.plant}: {job.what} tuned {gains} (training objective "
+                f"{h['initial']['objective']:.4g} -> {h['tuned']['objective']:.4g} held out){tail}"
+            )
+        return f"{job.plant}: Monte Carlo of {self.cfg.runs} runs, {job.what} gains{tail}"
+
+    def timing(self) -> dict[str, float]:
+        out = {}
+        for job in self.jobs:
+            path = self.directory / "jobs" / f"{job.name}.json"
+            if path.exists():
+                out[job.name] = json.loads(path.read_text())["seconds"]
+        return out
+
+    def computed_by(self) -> dict[str, int]:
+        """Process index -> jobs it computed (of those with a record)."""
+        out: dict[str, int] = {}
+        for job in self.jobs:
+            path = self.directory / "jobs" / f"{job.name}.json"
+            if path.exists():
+                p = str(json.loads(path.read_text()).get("process", 0))
+                out[p] = out.get(p, 0) + 1
+        return out
+
+
+def work(
+    cfg: CompareConfig,
+    scenarios: dict[str, jaxftc.Scenario],
+    montecarlo_table: dict[str, dict],
+    directory: str | Path,
+    process: int,
+    check: Callable[[], None] | None = None,
+) -> int:
+    """Compute jobs of the comparison in ``directory`` that no other process has claimed (one
+    of the processes :func:`compare` shares them with), until none is left that this one can
+    take: a Monte Carlo whose tunings another live process still computes is waited for.
+
+    Returns:
+        How many jobs this process computed.
+    """
+    job_set = _Comparison(cfg, scenarios, montecarlo_table, Path(directory), process)
+    check = check or (lambda: None)
+    computed = 0
+    while True:
+        took, waiting = False, False
+        for job in job_set.jobs:
+            if job_set.done(job):
+                continue
+            if job_set.blocked(job):
+                waiting |= any(
+                    job_set.held_elsewhere(Job(job.plant, "tune", k)) for k in cfg.estimators
+                )
+                continue
+            if not job_set.claim(job):
+                continue
+            job_set.run(job)
+            computed += 1
+            took = True
+            check()
+        if not took and not waiting:
+            return computed
+        if not took:
+            time.sleep(0.2)
+            check()
+
+
 def compare(
     cfg: CompareConfig,
     scenarios: dict[str, jaxftc.Scenario],
@@ -144,6 +406,8 @@ def compare(
     log: Callable[[str], None] | None = _stderr,
     progress: bool = True,
     tables: dict | None = None,
+    processes: int = 1,
+    start_others: Callable[[int], Any] | None = None,
 ) -> dict[str, Any]:
     """Tune and evaluate every estimator on every plant; write the leaderboard.
 
@@ -157,12 +421,17 @@ def compare(
         log: one line per finished job (``None``: silent).
         progress: a progress bar over the jobs on stderr.
         tables: the raw tables given (recorded in ``compare.toml`` as the identity).
+        processes: how many local processes may share the jobs (no more than jobs left).
+        start_others: ``start_others(n)`` starts processes ``1 .. n - 1`` (each running
+            :func:`work`), once this directory holds the comparison; returns an object with
+            ``running()``, ``stop()`` and ``failures()``
+            (:class:`jaxftc.layout.LocalProcesses`). Without it the jobs run here.
 
     Returns:
         The leaderboard (as in ``leaderboard.json``).
     """
-    import montecarlo
-    import tuning
+    from jaxftc.layout import layout_text
+    from tuning.parameters import scenario_value
 
     from . import leaderboard
 
@@ -170,103 +439,86 @@ def compare(
     directory = Path(directory)
     claim(directory, cfg, tables or {}, resume)
     t_start = time.perf_counter()
-    jobs = [(p, k) for p in cfg.plants for k in cfg.estimators]
-    jobs += [(p, v) for p in cfg.plants for v in ("default", "tuned")]
+    job_set = _Comparison(cfg, scenarios, montecarlo_table, directory, 0)
+    for plant in cfg.plants:
+        pdir = directory / plant
+        pdir.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(pdir / "scenario.toml", job_set.base[plant].to_toml().encode())
+    job_set.clear_claims()  # those an interrupted comparison left
+    left = sum(not job_set.done(j) for j in job_set.jobs)
+    processes = max(min(processes, left), 1) if start_others is not None else 1
+    others = start_others(processes) if processes > 1 else None
+    layout = layout_text(processes, len(jax.devices()))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), unit="job", file=sys.stderr)
-    timing: dict[str, float] = {}
-    results: dict[str, Any] = {}
+        say(f"compare: {len(job_set.jobs)} jobs, {layout} -> {directory}")
+        bar = tqdm(total=len(job_set.jobs), unit="job", file=sys.stderr)
+    announced: set[Job] = set()
+
+    def announce() -> None:  # a line per job newly found done, by whichever process
+        for job in job_set.jobs:
+            if job not in announced and job_set.done(job):
+                announced.add(job)
+                if bar is not None:
+                    bar.update(1)
+                say(job_set.line(job))
+
+    announce()
     try:
-        for plant in cfg.plants:
-            pdir = directory / plant
-            pdir.mkdir(parents=True, exist_ok=True)
-            mc_scenario, dist = montecarlo.monte_carlo_scenario(
-                scenarios[plant], montecarlo_table.get(plant)
-            )
-            base = base_scenario(mc_scenario)
-            atomic_write_bytes(pdir / "scenario.toml", base.to_toml().encode())
-            tuned: dict[str, dict[str, float]] = {}
-            for kind in cfg.estimators:
+        while True:
+            took = False
+            for job in job_set.jobs:
+                if job_set.done(job) or job_set.blocked(job):
+                    continue
+                if others is not None and not job_set.claim(job):
+                    continue
                 if bar is not None:
-                    bar.set_description_str(f"{plant}: tune {kind}")
-                tdir = pdir / "tune" / kind
-                done = tdir / "tuned.json"
-                t0 = time.perf_counter()
-                if done.exists():
-                    report = json.loads(done.read_text())
-                else:
-                    config = tuning.TuningConfig(
-                        params=tuned_gains(kind, base),
-                        objective=cfg.objective,
-                        steps=cfg.tune_steps,
-                        batch=cfg.batch,
-                        heldout_batch=cfg.batch,
-                        seed=cfg.seed,
-                        heldout_seed=cfg.heldout_seed,
-                        learning_rate=cfg.learning_rate,
-                        bound_factor=cfg.bound_factor,
-                        grid=0,
-                    )
-                    scenario = base.with_overrides({"compensator.kind": kind})
-                    report = tuning.tune(
-                        scenario,
-                        config,
-                        dist,
-                        tdir,
-                        log=None,
-                        record=record(scenario, seed=cfg.seed),
-                    )
-                tuned[kind] = report["tuned"]
-                timing[f"{plant}.tune.{kind}"] = time.perf_counter() - t0
-                h = report["evaluation"]["heldout_exact"]
-                say(
-                    f"{plant}: {kind} tuned "
-                    + ", ".join(
-                        f"{k.split('.', 1)[1]} = {v:.4g}" for k, v in report["tuned"].items()
-                    )
-                    + f" (training objective {h['initial']['objective']:.4g} -> "
-                    f"{h['tuned']['objective']:.4g} held out) [{time.perf_counter() - t0:.0f} s]"
-                )
-                if bar is not None:
-                    bar.update(1)
-            overrides = {k: v for gains in tuned.values() for k, v in gains.items()}
-            variants = {"default": base, "tuned": base.with_overrides(overrides)}
-            results[plant] = {"tuned_gains": tuned, "default_gains": {}}
-            for kind in cfg.estimators:
-                results[plant]["default_gains"][kind] = {
-                    name: tuning.parameters.scenario_value(base, name)
-                    for name in tuned_gains(kind, base)
-                }
-            for variant, scenario in variants.items():
-                if bar is not None:
-                    bar.set_description_str(f"{plant}: Monte Carlo, {variant} gains")
-                t0 = time.perf_counter()
-                table = dict(montecarlo_table.get(plant) or {})
-                table.update(
-                    runs=cfg.runs,
-                    seed=cfg.heldout_seed,
-                    compensators=list(cfg.kinds),
-                    envelope_runs=0,
-                )
-                mc = montecarlo.from_tables(scenario, table)
-                mdir = pdir / variant
-                again = (mdir / "config.toml").exists()
-                if (mdir / "summary.json").exists() and (mdir / "runs.csv").exists():
-                    summary = json.loads((mdir / "summary.json").read_text())
-                else:
-                    summary = montecarlo.run(mc, mdir, resume=again, progress=False)
-                results[plant][variant] = summary
-                timing[f"{plant}.montecarlo.{variant}"] = time.perf_counter() - t0
-                took = time.perf_counter() - t0
-                say(f"{plant}: Monte Carlo of {cfg.runs} runs, {variant} gains [{took:.0f} s]")
-                if bar is not None:
-                    bar.update(1)
+                    doing = "tune" if job.stage == "tune" else "Monte Carlo,"
+                    bar.set_description_str(f"{job.plant}: {doing} {job.what}")
+                job_set.run(job)
+                took = True
+                announce()
+            announce()
+            if len(announced) == len(job_set.jobs):
+                break
+            if others is not None and others.running():
+                if not took:
+                    time.sleep(0.2)
+                continue
+            # Nobody else computes: what is left was claimed by a process that stopped
+            # (its claim stays) or waits on such a job; compute it here.
+            if others is not None:
+                for line in others.failures():
+                    _stderr(f"compare: warning: {line} (its jobs were computed here)")
+                others = None
+            elif not took:  # pragma: no cover - every job runs in order in one process
+                raise RuntimeError("compare: jobs left that this process cannot run")
+            job_set.clear_claims()
+    except BaseException:
+        if others is not None:
+            others.stop()
+        raise
     finally:
         if bar is not None:
             bar.close()
+    if others is not None:
+        for line in others.failures():
+            _stderr(f"compare: warning: {line} (the others computed its jobs)")
+    results: dict[str, Any] = {}
+    for plant in cfg.plants:
+        base = job_set.base[plant]
+        results[plant] = {
+            "tuned_gains": job_set.tuned(plant),
+            "default_gains": {
+                kind: {name: scenario_value(base, name) for name in tuned_gains(kind, base)}
+                for kind in cfg.estimators
+            },
+        }
+        for variant in VARIANTS:
+            mdir = directory / plant / variant
+            results[plant][variant] = json.loads((mdir / "summary.json").read_text())
     say("writing the leaderboard and plots")
     board = leaderboard.build(cfg, directory, results)
     board["record"] = record(
@@ -274,8 +526,11 @@ def compare(
         seed=cfg.seed,
         compare=cfg.to_dict(),
         wall_s=time.perf_counter() - t_start,
+        layout=layout,
+        processes=processes,
+        jobs_computed_by_process=job_set.computed_by(),
     )
-    board["timing_s"] = timing
+    board["timing_s"] = job_set.timing()
     leaderboard.write(directory, board)
     leaderboard.plots(cfg, directory, board, scenarios)
     write_json(directory / "run.json", board["record"])
