@@ -17,6 +17,13 @@ Layout of ``DIR``::
     <plant>/tune/<estimator>/       jaxftc tune's output (tuned.json, tuned.toml, loss curve)
     <plant>/default/, <plant>/tuned/  jaxftc montecarlo's output (runs.csv, summary.json, ...)
     leaderboard.md/.json/.csv, *.png, run.json   written when every job is done
+    jobs/<job>.json                 how long each job took, and which process computed it
+    claims/<job>.claim              while a process computes the job (its pid)
+
+The jobs (a tuning; a Monte Carlo, which waits for its plant's tunings) are shared by the
+processes of the layout (:mod:`jaxftc.layout`; :func:`work`): each claims whole jobs through
+``claims/`` and the first one writes the leaderboard. A job's result depends on its inputs
+only, and every process runs the same one-device programs, so the layout changes no result.
 
 A job whose output is complete is not recomputed: after an interruption, the same command
 (or ``--resume DIR``) continues where it stopped, and the Monte Carlo resumes chunk by chunk.
@@ -179,6 +186,7 @@ class _Comparison:
         self.cfg, self.directory, self.process = cfg, directory, process
         self.table = montecarlo_table
         self.jobs = jobs(cfg)
+        self._done: set[Job] = set()
         self.base, self.dist = {}, {}
         for plant in cfg.plants:
             mc_scenario, self.dist[plant] = montecarlo.monte_carlo_scenario(
@@ -207,10 +215,16 @@ class _Comparison:
         return report
 
     def done(self, job: Job) -> bool:
+        if job in self._done:
+            return True
         if job.stage == "tune":
-            return self.report(job) is not None
-        out = self.output(job)
-        return (out / "summary.json").exists() and (out / "runs.csv").exists()
+            finished = self.report(job) is not None
+        else:
+            out = self.output(job)
+            finished = (out / "summary.json").exists() and (out / "runs.csv").exists()
+        if finished:
+            self._done.add(job)  # a finished job's outputs are not removed
+        return finished
 
     def blocked(self, job: Job) -> bool:
         """A Monte Carlo whose plant has a tuning not done yet."""
@@ -251,6 +265,11 @@ class _Comparison:
         except PermissionError:  # pragma: no cover - a process of another user
             return True
         return True
+
+    def finishing(self, job: Job) -> bool:
+        """Done, but another process is still recording it (``jobs/``, then its claim)."""
+        record = self.directory / "jobs" / f"{job.name}.json"
+        return not record.exists() and self.held_elsewhere(job)
 
     def clear_claims(self) -> None:
         for path in (self.directory / "claims").glob("*.claim"):
@@ -460,6 +479,8 @@ def compare(
     def announce() -> None:  # a line per job newly found done, by whichever process
         for job in job_set.jobs:
             if job not in announced and job_set.done(job):
+                if job_set.finishing(job):
+                    continue  # its time is not recorded yet: say it at the next look
                 announced.add(job)
                 if bar is not None:
                     bar.update(1)

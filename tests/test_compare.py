@@ -196,3 +196,46 @@ def test_reads_a_jaxftc_scenario_file(tmp_path):
     assert cfg.plants == ("linear_axis",) and cfg.tune_steps == 7
     assert "runs" not in mc_tables["linear_axis"] and "friction_scale" in mc_tables["linear_axis"]
     assert scenarios["linear_axis"].simulation.dtype == "float64"  # the file sets it
+
+
+def _compare_process(argv) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "compare", *argv], capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.slow
+def test_the_layout_of_processes_changes_no_result(small, tmp_path):
+    """The same comparison with its jobs shared by two pinned processes (the default on two
+    cores) and in one process: the same tuned gains, held-out runs (runs.csv as text) and
+    leaderboard, bit for bit; run.json says which layout ran and which process computed what."""
+    import os
+
+    _, argv = small
+    i = argv.index("--out")
+    argv = argv[:i] + argv[i + 2 :]
+    n = min(2, len(os.sched_getaffinity(0)))
+    outs = {}
+    for processes in (n, 1):
+        outs[processes] = out = tmp_path / f"p{processes}"
+        _compare_process([*argv, "--out", str(out), "--local-processes", str(processes)])
+    shared, alone = outs[n], outs[1]
+    a = json.loads((shared / "leaderboard.json").read_text())
+    b = json.loads((alone / "leaderboard.json").read_text())
+    assert a["plants"] == b["plants"]
+    for variant in ("default", "tuned"):
+        text = (shared / "two_mass" / variant / "runs.csv").read_text()
+        assert text == (alone / "two_mass" / variant / "runs.csv").read_text()
+    for kind in ("nlga", "eso"):
+        x = json.loads((shared / "two_mass" / "tune" / kind / "tuned.json").read_text())
+        y = json.loads((alone / "two_mass" / "tune" / kind / "tuned.json").read_text())
+        assert x["tuned"] == y["tuned"] and x["evaluation"] == y["evaluation"]
+    run = json.loads((shared / "run.json").read_text())
+    assert run["processes"] == n and run["layout"].startswith(f"{n} process")
+    assert sum(run["jobs_computed_by_process"].values()) == 4
+    assert json.loads((alone / "run.json").read_text())["jobs_computed_by_process"] == {"0": 4}
+    assert not list((shared / "claims").glob("*.claim"))

@@ -139,6 +139,39 @@ def test_montecarlo_interrupted_in_the_tail_after_100_percent_resumes(tmp_path):
     _resume(out)
 
 
+COMPARE = ["--plant", "two_mass", "--estimators", "nlga,eso,dob", "--tune-steps", "2"]
+COMPARE += ["--batch", "2", "--runs", "6", "--no-progress", "--set", "montecarlo.duration=2.0"]
+COMPARE += ["--set", "plant.kind=two_mass"]
+COMPARE += ["--local-processes", str(min(2, len(os.sched_getaffinity(0))))]
+
+
+def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tmp_path):
+    """Ctrl-C once the first tuning is saved, the other process still tuning: exit 130 with one
+    line, no process of the comparison left; the rerun keeps the saved tuning (not rewritten)
+    and completes the leaderboard."""
+    out = tmp_path / "cmp"
+    proc = _start("compare.cli", [*COMPARE, "--out", str(out)])
+    tuned = out / "two_mass" / "tune"
+    _wait_for(lambda: tuned.is_dir() and any(tuned.glob("*/tuned.json")), proc)
+    first = next(tuned.glob("*/tuned.json"))
+    stamp = first.stat().st_mtime_ns
+    rc, err = _interrupt(proc)
+    assert rc == 130, err
+    assert "Traceback" not in err and err.rstrip().endswith("jaxftc: interrupted"), err
+    assert _processes_of(out) == [], _processes_of(out)
+    assert not (out / "leaderboard.json").exists()
+    rerun = subprocess.run(
+        [sys.executable, "-m", "compare", *COMPARE, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert rerun.returncode == 0, rerun.stderr
+    assert first.stat().st_mtime_ns == stamp
+    assert len(list(tuned.glob("*/tuned.json"))) == 3
+    assert (out / "leaderboard.json").exists() and not list((out / "claims").glob("*.claim"))
+
+
 def test_simulate_interrupted_exits_130_without_a_traceback(tmp_path):
     proc = _start("jaxftc.cli", ["simulate", "--out", str(tmp_path / "sim")])
     _wait_for(lambda: proc.stdout.readline().strip() == "ready", proc)
