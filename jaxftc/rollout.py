@@ -438,14 +438,24 @@ class _Carry(NamedTuple):
     nonfinite: Array
     draw: tuple  # per_step/counter noise: sample k's n + 1 standard normals (float32), else ()
     next_key: object  # per_step noise: noise.sample_key(key, k + 1), else ()
+    kept: object = ()  # with keep_every = E: the applied estimate's error every E samples
 
 
-def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat: bool = False):
+def _simulate(
+    loop: ClosedLoop,
+    key: Array,
+    record: bool,
+    every: int = 1,
+    remat: bool = False,
+    keep_every: int = 0,
+):
     cfg, p = loop.config, loop.params
-    if every < 1 or cfg.n_steps % every:
-        raise ValueError(
-            f"every = {every!r}: must be a positive divisor of the number of steps {cfg.n_steps}"
-        )
+    for name, value in (("every", every), ("keep_every", keep_every or 1)):
+        if value < 1 or cfg.n_steps % value:
+            raise ValueError(
+                f"{name} = {value!r}: must be a positive divisor of the number of steps "
+                f"{cfg.n_steps}"
+            )
     dtype = p.sample_time.dtype
     plant = cfg.plant
     nx = plant.n_states
@@ -466,6 +476,8 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             state_noise * p.noise_std[None, :],
             jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std,
         )
+        if keep_every:  # the sample index, for the kept samples
+            noise_inputs += (jnp.arange(n, dtype=jnp.uint32),)
     coeffs = af.discretize(p.filter, p.sample_time)
     rivals = cfg.estimators
     rival_coeffs = tuple(e.coefficients(p.estimators[e.name], p.sample_time) for e in rivals)
@@ -492,7 +504,8 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             noise_k = tuple(draw[j] * p.noise_std[j] for j in range(nx))
             d_k = draw[nx] * p.disturbance_std
         else:
-            t, noise_k, d_k = inputs
+            t, noise_k, d_k, *index = inputs
+            k = index[0] if index else None
             next_draw = next_key = ()
         x, z = c.w[:nx], c.w[nx]
         xm = tuple(x[j] + noise_k[j] for j in range(nx))
@@ -555,8 +568,27 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
             control=u,
             control_change=jnp.where(t > 0, jnp.abs(u - c.last_input), zero),
         )
+        kept = c.kept
+        if keep_every:  # in place, one element per step (XLA updates the carry's buffer)
+            slot = k // jnp.uint32(keep_every)
+            now = jnp.where(
+                k % jnp.uint32(keep_every) == 0,
+                f_est - f_true,
+                jax.lax.dynamic_index_in_dim(kept, slot, keepdims=False),
+            )
+            kept = jax.lax.dynamic_update_index_in_dim(kept, now, slot, 0)
         carry = _Carry(
-            w_next, filt, rival_states, u, v_model, acc, diverged, nonfinite, next_draw, next_key
+            w_next,
+            filt,
+            rival_states,
+            u,
+            v_model,
+            acc,
+            diverged,
+            nonfinite,
+            next_draw,
+            next_key,
+            kept,
         )
         if not record:
             return carry, None
@@ -589,8 +621,19 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     states0 = tuple(
         e.init(p.estimators[e.name], k) for e, k in zip(rivals, rival_coeffs, strict=True)
     )
+    kept0 = jnp.zeros((n // keep_every,), dtype) if keep_every else ()
     carry0 = _Carry(
-        w0, af.init(p.filter), states0, zero, zero, accumulator(dtype), false, false, draw0, key1
+        w0,
+        af.init(p.filter),
+        states0,
+        zero,
+        zero,
+        accumulator(dtype),
+        false,
+        false,
+        draw0,
+        key1,
+        kept0,
     )
     # Rematerialising the step keeps only the carry per step for the backward pass.
     body = jax.checkpoint(step) if remat else step
@@ -606,6 +649,8 @@ def _simulate(loop: ClosedLoop, key: Array, record: bool, every: int = 1, remat:
     else:
         final, traj = jax.lax.scan(body, carry0, inputs)
     metrics = finalize(final.acc, final.diverged, final.nonfinite)
+    if keep_every:
+        return (times[::keep_every], final.kept), metrics
     return traj, metrics
 
 
@@ -635,6 +680,26 @@ def rollout_metrics(loop: ClosedLoop, key: Array, remat: bool = False) -> Metric
     Under ``jax.grad`` the scan keeps one carry per step (linear in the horizon);
     ``remat=True`` makes that carry all it keeps (about 6x less than without)."""
     return _simulate(loop, key, record=False, remat=remat)[1]
+
+
+def rollout_estimate_error(
+    loop: ClosedLoop, key: Array, every: int
+) -> tuple[tuple[Array, Array], Metrics]:
+    """:func:`rollout_metrics`, and the error of the friction estimate the compensator applies
+    (``Trajectory.estimate - Trajectory.friction``) at every ``every``-th sample.
+
+    The samples are kept in the scan's carry (one element written per step), so the record
+    costs about what the metrics alone cost: the Monte Carlo's envelope. ``rollout(every=E)``
+    gives the same samples (same noise; equal up to float rounding of the compiled program)
+    with the whole trajectory.
+
+    Args:
+        every: static; must divide the number of steps.
+
+    Returns:
+        ``((time, error), metrics)``, ``time`` and ``error`` of shape ``(n_steps // every,)``.
+    """
+    return _simulate(loop, key, record=False, keep_every=every)
 
 
 _rollout_jit = jax.jit(rollout, static_argnames=("every", "remat"))

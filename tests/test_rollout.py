@@ -246,3 +246,29 @@ def test_diverging_run_is_frozen_and_flagged():
     traj, m = jax.jit(jaxftc.rollout)(jaxftc.build(s), jax.random.key(0))
     assert bool(m.diverged) and not bool(m.nonfinite)
     np.testing.assert_array_equal(traj.state[-1], traj.state[-2])
+
+
+@pytest.mark.parametrize("stream", ["counter", "per_step", "block"])
+def test_the_kept_estimate_error_is_the_decimated_trajectory(short_loop, stream):
+    """rollout_estimate_error (samples kept in the scan's carry, one written per step) against
+    rollout(every=E) (the whole trajectory, nested scans): same sample times bit for bit, the
+    same errors and metrics to 1e-12 (float64), for every noise stream (block: the sample
+    index is an extra scan input)."""
+    from jaxftc.rollout import rollout_estimate_error
+
+    loop = short_loop.with_config(noise_stream=stream).with_compensator("nlga")
+    n = loop.config.n_steps
+    every = next(e for e in (40, 25, 20, 10, 5, 4, 2) if n % e == 0 and n // e >= 10)
+    key = jax.random.key(7)
+    (time, error), m = jax.jit(rollout_estimate_error, static_argnums=2)(loop, key, every)
+    traj, m_ref = jax.jit(jaxftc.rollout, static_argnames="every")(loop, key, every=every)
+    assert time.shape == error.shape == (n // every,)
+    np.testing.assert_array_equal(np.asarray(time), np.asarray(traj.time))
+    ref = np.asarray(traj.estimate - traj.friction)
+    assert np.max(np.abs(ref)) > 1e-3  # the error is not trivially zero
+    np.testing.assert_allclose(np.asarray(error), ref, rtol=1e-12, atol=1e-12)
+    for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(m_ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+    assert n % 3
+    with pytest.raises(ValueError, match="keep_every = 3: must be a positive divisor"):
+        rollout_estimate_error(loop, key, 3)
