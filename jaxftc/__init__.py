@@ -26,6 +26,7 @@ _NAMES = {
     "build": ("rollout", "build"),
     "rollout": ("rollout", "rollout"),
     "rollout_metrics": ("rollout", "rollout_metrics"),
+    "rollout_estimate_error": ("rollout", "rollout_estimate_error"),
     "simulate": ("rollout", "simulate"),
     "Scenario": ("scenario", "Scenario"),
     "ScenarioError": ("fields", "ScenarioError"),
