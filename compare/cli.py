@@ -232,11 +232,18 @@ def command(args) -> int:
         processes = 1
     else:
         layout.check_count("--local-processes", args.local_processes)
-        processes = args.local_processes or layout.default_processes()
-        if layout.backend_started():  # called from a program already computing with JAX
-            processes = 1
+        processes = layout.choose(args.local_processes)
         if processes > 1:
             layout.pin_first()  # before resolve starts JAX: one device, on the first core
+    try:
+        return _command(args, processes)
+    finally:
+        layout.unpin()  # a caller of main() gets its cores back
+
+
+def _command(args, processes: int) -> int:
+    from jaxftc import layout
+
     cfg, scenarios, mc_tables, directory, resume, tables = resolve(args)
     out = output_directory(directory, "--resume" if resume else "--out")
     dtypes = {s.simulation.dtype for s in scenarios.values()}
@@ -246,12 +253,7 @@ def command(args) -> int:
         from .run import claim, work
 
         claim(Path(out), cfg, tables, resume=True)
-
-        def check():
-            if layout.parent_gone():  # the first process is gone: stop
-                raise KeyboardInterrupt
-
-        work(cfg, scenarios, mc_tables, out, args.worker, check=check)
+        work(cfg, scenarios, mc_tables, out, args.worker, check=layout.stop_if_parent_gone)
         return 0
     from .run import compare
 

@@ -36,6 +36,7 @@ import os
 import sys
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -43,7 +44,7 @@ from typing import Any, NamedTuple
 import jax
 
 import jaxftc
-from jaxftc import ScenarioError, estimators
+from jaxftc import ScenarioError, estimators, layout
 from jaxftc.provenance import atomic_write_bytes, record, write_json
 from jaxftc.rollout import estimator_gains
 from jaxftc.scenario import toml_value
@@ -232,44 +233,24 @@ class _Comparison:
             self.done(Job(job.plant, "tune", k)) for k in self.cfg.estimators
         )
 
-    # Claims: DIR/claims/<job>.claim (O_EXCL), removed when the job is done.
+    # Claims: DIR/claims/<job>.claim (jaxftc.layout.claim), removed when the job is done;
+    # records: DIR/jobs/<job>.json, written when it is done.
     def _claim_path(self, job: Job) -> Path:
         return self.directory / "claims" / f"{job.name}.claim"
 
+    def _record_path(self, job: Job) -> Path:
+        return self.directory / "jobs" / f"{job.name}.json"
+
     def claim(self, job: Job) -> bool:
-        path = self._claim_path(job)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            return False
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        if self.done(job):  # finished (and its claim dropped) between the two checks
-            path.unlink(missing_ok=True)
-            return False
-        return True
+        return layout.claim(self._claim_path(job), lambda: self.done(job))
 
     def held_elsewhere(self, job: Job) -> bool:
         """Whether another live process holds ``job``'s claim."""
-        try:
-            pid = int(self._claim_path(job).read_text() or 0)
-        except (OSError, ValueError):
-            return False
-        if not pid or pid == os.getpid():
-            return False
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:  # pragma: no cover - a process of another user
-            return True
-        return True
+        return layout.held_elsewhere(self._claim_path(job))
 
     def finishing(self, job: Job) -> bool:
         """Done, but another process is still recording it (``jobs/``, then its claim)."""
-        record = self.directory / "jobs" / f"{job.name}.json"
-        return not record.exists() and self.held_elsewhere(job)
+        return not self._record_path(job).exists() and self.held_elsewhere(job)
 
     def clear_claims(self) -> None:
         for path in (self.directory / "claims").glob("*.claim"):
@@ -283,7 +264,7 @@ class _Comparison:
         else:
             self._montecarlo(job)
         write_json(
-            self.directory / "jobs" / f"{job.name}.json",
+            self._record_path(job),
             {"seconds": time.perf_counter() - t0, "process": self.process, "pid": os.getpid()},
         )
         self._claim_path(job).unlink(missing_ok=True)
@@ -338,9 +319,14 @@ class _Comparison:
         mdir = self.output(job)
         montecarlo.run(mc, mdir, resume=(mdir / "config.toml").exists(), progress=False)
 
+    def records(self) -> dict[Job, dict]:
+        """The record (time, process) of every job that has one."""
+        paths = {job: self._record_path(job) for job in self.jobs}
+        return {job: json.loads(p.read_text()) for job, p in paths.items() if p.exists()}
+
     def line(self, job: Job) -> str:
         """What a finished job found, in one line."""
-        took = self.directory / "jobs" / f"{job.name}.json"
+        took = self._record_path(job)
         tail = ""
         if took.exists():
             t = json.loads(took.read_text())
@@ -355,24 +341,6 @@ class _Comparison:
                 f"{h['initial']['objective']:.4g} -> {h['tuned']['objective']:.4g} held out){tail}"
             )
         return f"{job.plant}: Monte Carlo of {self.cfg.runs} runs, {job.what} gains{tail}"
-
-    def timing(self) -> dict[str, float]:
-        out = {}
-        for job in self.jobs:
-            path = self.directory / "jobs" / f"{job.name}.json"
-            if path.exists():
-                out[job.name] = json.loads(path.read_text())["seconds"]
-        return out
-
-    def computed_by(self) -> dict[str, int]:
-        """Process index -> jobs it computed (of those with a record)."""
-        out: dict[str, int] = {}
-        for job in self.jobs:
-            path = self.directory / "jobs" / f"{job.name}.json"
-            if path.exists():
-                p = str(json.loads(path.read_text()).get("process", 0))
-                out[p] = out.get(p, 0) + 1
-        return out
 
 
 def work(
@@ -449,7 +417,6 @@ def compare(
     Returns:
         The leaderboard (as in ``leaderboard.json``).
     """
-    from jaxftc.layout import layout_text
     from tuning.parameters import scenario_value
 
     from . import leaderboard
@@ -467,12 +434,12 @@ def compare(
     left = sum(not job_set.done(j) for j in job_set.jobs)
     processes = max(min(processes, left), 1) if start_others is not None else 1
     others = start_others(processes) if processes > 1 else None
-    layout = layout_text(processes, len(jax.devices()))
+    layout_line = layout.layout_text(processes, len(jax.devices()))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        say(f"compare: {len(job_set.jobs)} jobs, {layout} -> {directory}")
+        say(f"compare: {len(job_set.jobs)} jobs, {layout_line} -> {directory}")
         bar = tqdm(total=len(job_set.jobs), unit="job", file=sys.stderr)
     announced: set[Job] = set()
 
@@ -542,16 +509,18 @@ def compare(
             results[plant][variant] = json.loads((mdir / "summary.json").read_text())
     say("writing the leaderboard and plots")
     board = leaderboard.build(cfg, directory, results)
+    records = job_set.records()
+    computed_by = Counter(str(r.get("process", 0)) for r in records.values())
     board["record"] = record(
         scenarios[cfg.plants[0]],
         seed=cfg.seed,
         compare=cfg.to_dict(),
         wall_s=time.perf_counter() - t_start,
-        layout=layout,
+        layout=layout_line,
         processes=processes,
-        jobs_computed_by_process=job_set.computed_by(),
+        jobs_computed_by_process=dict(computed_by),
     )
-    board["timing_s"] = job_set.timing()
+    board["timing_s"] = {job.name: r["seconds"] for job, r in records.items()}
     leaderboard.write(directory, board)
     leaderboard.plots(cfg, directory, board, scenarios)
     write_json(directory / "run.json", board["record"])

@@ -464,12 +464,29 @@ _saved_note: str | None = None
 block that the interrupt left (where what is done was saved, how to continue)."""
 
 
+_at_quit: list[Callable[[], None]] = []
+"""Called by :func:`_quit_interrupted` before the process ends (:func:`at_quit`)."""
+
+
+def at_quit(func: Callable[[], None]) -> None:
+    """Have ``func()`` run when an interrupt ends the process at once (:func:`_quit_interrupted`,
+    which skips ``finally`` blocks): quick, and safe in a signal handler (it may run in one).
+    :class:`jaxftc.layout.LocalProcesses` uses it to pass the interrupt to the processes it
+    started, whichever way the first one ends."""
+    _at_quit.append(func)
+
+
 def _quit_interrupted() -> None:
     """Say so (one line), flush, and end the process with :data:`EXIT_INTERRUPTED` at once.
 
     ``os._exit``: the interrupt may have come while XLA was still computing on its own threads
     (asynchronous dispatch), and tearing the interpreter down under them crashes (a segfault,
     exit 139). What a command had finished is on disk already (written atomically)."""
+    for func in _at_quit:
+        try:
+            func()
+        except Exception:  # noqa: BLE001 - the process ends now whatever a hook does
+            pass
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import subprocess
 from collections.abc import Callable
+from pathlib import Path
 
 _BEFORE_PIN: list[int] | None = None  # the usable CPUs before pin_first pinned this process
 
@@ -51,9 +52,9 @@ def backend_started() -> bool:
 def default_processes(coordinated: bool = False) -> int:
     """How many local processes share the work when the user did not say: one per usable core
     on a CPU-only JAX; 1 under ``jax.distributed`` (``coordinated``), where ``XLA_FLAGS`` sets a
-    host device count, where ``JAX_PLATFORMS`` names another platform, where a JAX plugin for
-    an accelerator is installed, or where JAX has already started in this process."""
-    if coordinated or backend_started():
+    host device count, where ``JAX_PLATFORMS`` names another platform, or where a JAX plugin
+    for an accelerator is installed."""
+    if coordinated:
         return 1
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return 1
@@ -66,6 +67,59 @@ def default_processes(coordinated: bool = False) -> int:
         if metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None:
             return 1
     return len(usable_cpus())
+
+
+def choose(requested: int | None, coordinated: bool = False) -> int:
+    """The number of local processes: ``requested`` (a ``--local-processes``), else
+    :func:`default_processes`; 1 wherever JAX has already started in this process (it cannot be
+    given one device per core then)."""
+    if backend_started():
+        return 1
+    return requested or default_processes(coordinated)
+
+
+def claim(path: Path, done: Callable[[], bool]) -> bool:
+    """Claim a piece of shared work for this process: ``True`` when ``done()`` is false and no
+    other process holds the claim file ``path`` (created atomically, ``O_EXCL``, holding this
+    process's pid). A claim made just as another process finished the work is dropped again;
+    whoever finishes the work removes the claim after its output is written."""
+    if done():
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    if done():  # finished (and its claim dropped) between the two checks
+        path.unlink(missing_ok=True)
+        return False
+    return True
+
+
+def held_elsewhere(path: Path) -> bool:
+    """Whether another live process holds the claim file ``path`` (:func:`claim`)."""
+    try:
+        pid = int(path.read_text() or 0)
+    except (OSError, ValueError):
+        return False
+    if not pid or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - a process of another user
+        return True
+    return True
+
+
+def stop_if_parent_gone() -> None:
+    """In a process :class:`LocalProcesses` started: raise ``KeyboardInterrupt`` (stop, as on
+    Ctrl-C) once the first process has exited."""
+    if parent_gone():
+        raise KeyboardInterrupt
 
 
 def check_count(flag: str, n: int | None) -> None:
@@ -92,6 +146,15 @@ def pin_first() -> None:
     import jax
 
     jax.config.update("jax_num_cpu_devices", 1)
+
+
+def unpin() -> None:
+    """Undo :func:`pin_first`: this process may use every core it could before (JAX keeps the
+    one device it started with)."""
+    global _BEFORE_PIN
+    if _BEFORE_PIN is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, set(_BEFORE_PIN))
+    _BEFORE_PIN = None
 
 
 def pin_worker() -> None:
@@ -143,26 +206,36 @@ class LocalProcesses:
                 )
             )
             self.logs.append(log)
+        from .commandline import at_quit
+
+        at_quit(self.interrupt)  # a quit-at-once (a Ctrl-C in an import, a second one) too
         if not backend_started():
             pin_first()
 
     def release(self) -> None:
         """Let this process use every usable core again (the others have exited)."""
-        if hasattr(os, "sched_setaffinity"):
-            os.sched_setaffinity(0, set(self.usable))
+        unpin()
 
     def running(self) -> bool:
         return any(c.poll() is None for c in self.children)
 
-    def stop(self, timeout: float = 60.0) -> None:
-        """Ask the others to stop after their current piece of work (SIGINT); kill those that
-        have not after ``timeout`` seconds."""
+    def interrupt(self) -> None:
+        """Ask the others to stop after their current piece of work (SIGINT), not waiting."""
         import signal
-        import time
 
         for c in self.children:
-            if c.poll() is None:
-                c.send_signal(signal.SIGINT)
+            if c.returncode is None:
+                try:
+                    c.send_signal(signal.SIGINT)
+                except OSError:  # pragma: no cover - gone meanwhile
+                    pass
+
+    def stop(self, timeout: float = 60.0) -> None:
+        """:meth:`interrupt`, then wait; kill those that have not stopped after ``timeout``
+        seconds."""
+        import time
+
+        self.interrupt()
         end = time.monotonic() + timeout
         for c in self.children:
             try:

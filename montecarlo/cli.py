@@ -212,8 +212,7 @@ def _work(args) -> int:
 
     def check():
         interrupts.check()
-        if layout.parent_gone():  # the first process is gone: stop
-            raise KeyboardInterrupt
+        layout.stop_if_parent_gone()
 
     with SafeInterrupts("montecarlo") as interrupts:
         work(cfg, directory, check_interrupt=check)
@@ -222,9 +221,7 @@ def _work(args) -> int:
 
 def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
     coordinated = bool(args.coordinator) or args.num_processes is not None
-    processes = args.local_processes or layout.default_processes(coordinated)
-    if processes > 1 and layout.backend_started():
-        processes = 1
+    processes = layout.choose(args.local_processes, coordinated)
     local = None
     if processes > 1:
         from . import store
@@ -244,6 +241,8 @@ def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
         if local is not None:
             local.stop()
         raise
+    finally:
+        layout.unpin()  # a caller of main() gets its cores back
     if local is not None:
         for line in local.failures():
             print(f"montecarlo: warning: {line} (its chunks were computed here)", file=sys.stderr)

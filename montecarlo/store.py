@@ -15,12 +15,11 @@ configuration; anything else is refused (never overwritten).
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 
-from jaxftc import ScenarioError
+from jaxftc import ScenarioError, layout
 from jaxftc.provenance import atomic_write_bytes
 
 from . import config as _config
@@ -67,21 +66,9 @@ def chunk_path(directory: Path, k: int) -> Path:
 
 def claim_chunk(directory: Path, k: int) -> bool:
     """Claim chunk ``k`` for this process: ``True`` when the chunk is not on disk and no other
-    process has claimed it (its claim file is created atomically, ``O_EXCL``). A claim made
-    just as another process saved the chunk is dropped again."""
+    process has claimed it (:func:`jaxftc.layout.claim`)."""
     done = chunk_path(directory, k)
-    if done.exists():
-        return False
-    path = done.with_suffix(".claim")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
-    except FileExistsError:
-        return False
-    if done.exists():  # saved (and its claim dropped) between the two checks
-        path.unlink(missing_ok=True)
-        return False
-    return True
+    return layout.claim(done.with_suffix(".claim"), done.exists)
 
 
 def clear_claims(directory: Path) -> None:

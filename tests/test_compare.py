@@ -69,7 +69,11 @@ def small(tmp_path_factory):
     argv = ["--plant", "two_mass", "--estimators", "nlga,eso", "--tune-steps", "2"]
     argv += ["--batch", "2", "--runs", "6", "--out", str(out), "--no-progress"]
     argv += ["--set", "montecarlo.duration=2.0", "--set", "plant.kind=two_mass"]
+    import os
+
+    cores = os.sched_getaffinity(0)
     assert _main(argv) == 0
+    assert os.sched_getaffinity(0) == cores  # an in-process call gives the cores back
     return out, argv
 
 

@@ -142,7 +142,6 @@ def test_montecarlo_interrupted_in_the_tail_after_100_percent_resumes(tmp_path):
 COMPARE = ["--plant", "two_mass", "--estimators", "nlga,eso,dob", "--tune-steps", "2"]
 COMPARE += ["--batch", "2", "--runs", "6", "--no-progress", "--set", "montecarlo.duration=2.0"]
 COMPARE += ["--set", "plant.kind=two_mass"]
-COMPARE += ["--local-processes", str(min(2, len(os.sched_getaffinity(0))))]
 
 
 def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tmp_path):
@@ -150,7 +149,8 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     line, no process of the comparison left; the rerun keeps the saved tuning (not rewritten)
     and completes the leaderboard."""
     out = tmp_path / "cmp"
-    proc = _start("compare.cli", [*COMPARE, "--out", str(out)])
+    two = ["--local-processes", str(min(2, len(os.sched_getaffinity(0))))]
+    proc = _start("compare.cli", [*COMPARE, *two, "--out", str(out)])
     tuned = out / "two_mass" / "tune"
     _wait_for(lambda: tuned.is_dir() and any(tuned.glob("*/tuned.json")), proc)
     first = next(tuned.glob("*/tuned.json"))
@@ -158,10 +158,15 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     rc, err = _interrupt(proc)
     assert rc == 130, err
     assert "Traceback" not in err and err.rstrip().endswith("jaxftc: interrupted"), err
+    # The other process got the interrupt too, also where the first one quit at once (a
+    # Ctrl-C during an import): it stops at its next Python step, within seconds.
+    t0 = time.monotonic()
+    while _processes_of(out) and time.monotonic() - t0 < 60:
+        time.sleep(0.1)
     assert _processes_of(out) == [], _processes_of(out)
     assert not (out / "leaderboard.json").exists()
     rerun = subprocess.run(
-        [sys.executable, "-m", "compare", *COMPARE, "--out", str(out)],
+        [sys.executable, "-m", "compare", *COMPARE, *two, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=900,
