@@ -3,8 +3,10 @@
 ``A, B`` come from ``jax.jacfwd`` of the plant's frictionless, undisturbed vector field at its
 equilibrium (:meth:`jaxftc.plants.Plant.equilibrium`). Two ways to the gain:
 
-- :func:`gain`: ``control.lqr`` in float64 on NumPy arrays, what :func:`jaxftc.build` uses (a
-  constant of the built loop);
+- :func:`gain`: the continuous-time LQR in float64 on NumPy arrays, what :func:`jaxftc.build`
+  uses (a constant of the built loop): SciPy's Riccati solver, the same calls as
+  ``control.lqr`` makes without slycot (equal to it in the tests), without importing
+  python-control, which loads matplotlib and ``scipy.signal`` (1.7 s of every command's start);
 - :func:`design`: the same gain inside JAX (:mod:`jaxftc.care`), a differentiable function of
   the nominal parameters, ``Q`` and ``R`` (``jit``/``vmap``/``grad``), what
   :meth:`jaxftc.ClosedLoop.redesign` uses to co-design the controller with the filter.
@@ -76,12 +78,17 @@ def gain(plant: Plant, params, state_weight, input_weight):
     Returns:
         ``(K, closed_loop_poles)``: ``K`` shape ``(n,)``, poles shape ``(n,)`` complex.
     """
-    import control  # python-control (with SciPy): imported when a gain is designed
+    import scipy.linalg
 
     a, b = linearize(plant, params)
     q = np.asarray(state_weight, np.float64)
     q = np.diag(q) if q.ndim == 1 else q
-    k, _, poles = control.lqr(a, b, q, np.atleast_2d(np.asarray(input_weight, np.float64)))
+    r = np.atleast_2d(np.asarray(input_weight, np.float64))
+    # What control.lqr(a, b, q, r) computes by its SciPy method (tests/test_lqr.py checks the
+    # two agree): the stabilising Riccati solution X, K = R^-1 B' X, poles eig(A - B K).
+    x = scipy.linalg.solve_continuous_are(a, b, q, r)
+    k = np.linalg.solve(r, b.T @ x)
+    poles = np.linalg.eigvals(a - b @ k)
     return np.asarray(k, np.float64).reshape(plant.n_states), np.asarray(poles)
 
 

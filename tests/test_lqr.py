@@ -62,3 +62,32 @@ def test_scalar_lqr_closed_form():
     K, S, _ = control.lqr(np.zeros((1, 1)), np.ones((1, 1)), 4.0, 1.0)
     np.testing.assert_allclose(S, 2.0)
     np.testing.assert_allclose(K, 2.0)
+
+
+def test_gain_is_control_lqr_on_every_plant_and_weight():
+    """jaxftc.lqr.gain solves the Riccati equation with SciPy (no python-control import);
+    python-control's own lqr on the same linearisation gives the same gain and poles."""
+    import jaxftc.plants as plants
+
+    rng = np.random.default_rng(3)
+    for name in plants.names():
+        model = plants.get(name)
+        nominal = tuple(q.default for q in model.parameters)
+        a, b = lqr.linearize(model, nominal)
+        n = model.n_states
+        for _ in range(3):
+            q_diag = 10.0 ** rng.uniform(-2, 3, n)
+            r = 10.0 ** rng.uniform(-3, 1)
+            K, poles = lqr.gain(model, nominal, q_diag, r)
+            Kref, _, poles_ref = control.lqr(a, b, np.diag(q_diag), r)
+            np.testing.assert_allclose(K, np.asarray(Kref).ravel(), rtol=1e-12, atol=0)
+            np.testing.assert_allclose(
+                np.sort_complex(poles), np.sort_complex(poles_ref), rtol=1e-10
+            )
+            assert np.all(poles.real < 0)
+        # A full (non-diagonal) Q as well.
+        m = rng.normal(size=(n, n))
+        q_full = m @ m.T + np.eye(n)
+        K, _ = lqr.gain(model, nominal, q_full, 0.5)
+        Kref, _, _ = control.lqr(a, b, q_full, 0.5)
+        np.testing.assert_allclose(K, np.asarray(Kref).ravel(), rtol=1e-12, atol=0)
