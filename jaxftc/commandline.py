@@ -606,6 +606,16 @@ class SafeInterrupts:
         return False
 
 
+_owns_process = False
+
+
+def owns_process() -> bool:
+    """Whether the running command is the whole process (:func:`run` with ``final``: a console
+    script or ``python -m``), not a function called from a Python program: only then may it
+    set process-wide options such as ``XLA_FLAGS`` (:func:`jaxftc.layout.single_kernel_loops`)."""
+    return _owns_process
+
+
 def run(func, args, final: bool = False) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
     decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
@@ -625,8 +635,9 @@ def run(func, args, final: bool = False) -> int:
     import signal
     import threading
 
-    global _sigint, _saved_note
+    global _sigint, _saved_note, _owns_process
 
+    _owns_process = final
     main_thread = threading.current_thread() is threading.main_thread()
     handler, previous = _Sigint(), None
     _saved_note = None

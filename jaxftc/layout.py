@@ -49,6 +49,17 @@ def backend_started() -> bool:
         return False
 
 
+def cpu_only() -> bool:
+    """Whether JAX will run on the CPU alone: ``JAX_PLATFORMS`` unset or ``cpu``, and (unset)
+    no JAX plugin for an accelerator installed."""
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms:
+        return platforms == "cpu"
+    from importlib import metadata, util
+
+    return not (metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None)
+
+
 def default_processes(coordinated: bool = False) -> int:
     """How many local processes share the work when the user did not say: one per usable core
     on a CPU-only JAX; 1 under ``jax.distributed`` (``coordinated``), where ``XLA_FLAGS`` sets a
@@ -58,15 +69,49 @@ def default_processes(coordinated: bool = False) -> int:
         return 1
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return 1
-    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
-    if platforms and platforms != "cpu":
-        return 1
-    if not platforms:
-        from importlib import metadata, util
+    return len(usable_cpus()) if cpu_only() else 1
 
-        if metadata.entry_points(group="jax_plugins") or util.find_spec("libtpu") is not None:
-            return 1
-    return len(usable_cpus())
+
+SINGLE_KERNEL_LOOPS = (
+    "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+)
+"""The XLA:CPU option that compiles a loop (a rollout's ``lax.scan``) into one kernel: no
+dispatch of each step's kernels by the runtime, one thread per loop. The benchmarks' XLA mode
+``fused-loop``; it is faster at every batch size there and in the Monte Carlo's chunks."""
+
+
+def single_kernel_loops() -> bool:
+    """Compile this process's loops into single kernels (:data:`SINGLE_KERNEL_LOOPS`, added
+    to ``XLA_FLAGS``; processes started from here inherit it), on a CPU-only JAX whose backend
+    has not started yet, unless the user's ``XLA_FLAGS`` already pass backend options.
+
+    Results: float64 agrees with the default compilation to rounding (about 1e-15 relative
+    per run metric); float32 differs at float32 rounding, which a stick-slip run can amplify
+    (a few runs in a thousand of the default Monte Carlo by more than 1e-3 relative in their
+    tracking RMSE, rarely by percent): every process of one command compiles the same way, so
+    no layout changes a bit, but a float32 run of the library in a Python session (default
+    XLA options) is another realisation of the rounding.
+
+    Returns:
+        Whether the option is in effect for the programs this process compiles from now on.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SINGLE_KERNEL_LOOPS in flags.split():
+        return True
+    if "xla_backend_extra_options" in flags or backend_started() or not cpu_only():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_KERNEL_LOOPS}".strip()
+    return True
+
+
+def single_kernel_loops_in_effect() -> bool:
+    """Whether this process's ``XLA_FLAGS`` hold :data:`SINGLE_KERNEL_LOOPS` (``run.json``)."""
+    return SINGLE_KERNEL_LOOPS in os.environ.get("XLA_FLAGS", "").split()
+
+
+def loops_text() -> str:
+    """How loops compile, in words (first progress line)."""
+    return "loops as single kernels" if single_kernel_loops_in_effect() else "default XLA loops"
 
 
 def choose(requested: int | None, coordinated: bool = False) -> int:

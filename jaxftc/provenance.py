@@ -39,7 +39,8 @@ def _cpu_model() -> str:
 
 
 def machine() -> dict[str, Any]:
-    """Host description: OS, CPU model, logical cores, JAX devices."""
+    """Host description: OS, CPU model, logical cores, JAX devices, the ``XLA_FLAGS`` the
+    programs were compiled under (they can change float32 rounding)."""
     import jax
 
     return {
@@ -49,6 +50,7 @@ def machine() -> dict[str, Any]:
         "jax_backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
         "x64": bool(jax.config.jax_enable_x64),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

@@ -12,7 +12,7 @@ import jax
 
 import jaxftc
 from jaxftc import estimators
-from jaxftc.layout import layout_text
+from jaxftc.layout import layout_text, loops_text, single_kernel_loops_in_effect
 from jaxftc.provenance import record, write_json
 
 from . import report, store
@@ -123,7 +123,8 @@ def run(
     layout = layout_text(processes, len(engine.devices))
     if progress and main:
         print(
-            f"montecarlo: {n} runs x {len(cfg.compensators)} compensators, {layout} -> {directory}",
+            f"montecarlo: {n} runs x {len(cfg.compensators)} compensators, {layout}, "
+            f"{loops_text()} -> {directory}",
             file=sys.stderr,
             flush=True,
         )
@@ -242,6 +243,7 @@ def run(
                 montecarlo=cfg.to_dict()["montecarlo"],
                 dtype=cfg.dtype,
                 layout=layout,
+                single_kernel_loops=single_kernel_loops_in_effect(),
                 devices=[str(d) for d in engine.devices],
                 processes=jax.process_count() if jax.process_count() > 1 else processes,
                 chunk_size=c,
