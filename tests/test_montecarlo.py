@@ -30,10 +30,13 @@ def _cfg(runs=6, chunk=4, dtype="float64", **table):
 @pytest.fixture(scope="module")
 def reference_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("mc") / "ref"
+    flags = os.environ.get("XLA_FLAGS")
     assert (
         cli.main(["--runs", "6", "--chunk-size", "2", "--no-progress", "--out", str(out)] + SHORT)
         == 0
     )
+    # Called from Python, the command leaves the process's XLA options as they were.
+    assert os.environ.get("XLA_FLAGS") == flags
     return out
 
 

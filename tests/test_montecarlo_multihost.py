@@ -13,6 +13,8 @@ import sys
 import numpy as np
 import pytest
 
+from jaxftc.layout import SINGLE_KERNEL_LOOPS
+
 ARGS = [
     "-m",
     "montecarlo",
@@ -92,6 +94,9 @@ def _single(dtype, tmp_path_factory):
         _run(["--dtype", dtype, "--local-processes", "1"], out)
         run = json.loads((out / "run.json").read_text())
         assert run["processes"] == 1 and run["layout"] == "1 process, 1 XLA device"
+        # The command compiles its loops as single kernels, and says so.
+        assert run["single_kernel_loops"] is True
+        assert SINGLE_KERNEL_LOOPS in run["machine"]["xla_flags"].split()
         _SINGLE[dtype] = out
     return _SINGLE[dtype]
 
@@ -123,6 +128,50 @@ def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
     assert got.keys() == want.keys() and got
     for name in want:
         np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_the_users_backend_options_are_left_alone_and_float64_agrees(tmp_path, single_rows):
+    """XLA_FLAGS that already pass backend options are not touched (here they set another
+    loop threshold, so the loops compile another way), and float64 runs compiled either way
+    agree to 1e-12."""
+    own = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+    out = tmp_path / "own"
+    done = subprocess.run(
+        [sys.executable, *ARGS, *F64, "--local-processes", "1", "--out", str(out)],
+        env={**_env(), "XLA_FLAGS": own},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["single_kernel_loops"] is False
+    assert run["machine"]["xla_flags"] == own
+    _assert_same_runs(_rows(out / "runs.csv"), single_rows)
+
+
+def test_single_kernel_loops_only_before_the_backend_and_not_over_the_users(monkeypatch):
+    from jaxftc import layout
+
+    monkeypatch.setattr(layout, "backend_started", lambda: False)
+    monkeypatch.setattr(layout, "cpu_only", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_min_max=false")
+    assert layout.single_kernel_loops()
+    assert os.environ["XLA_FLAGS"].split() == [
+        "--xla_cpu_enable_fast_min_max=false",
+        SINGLE_KERNEL_LOOPS,
+    ]
+    assert layout.single_kernel_loops()  # once only
+    assert os.environ["XLA_FLAGS"].count(SINGLE_KERNEL_LOOPS) == 1
+    own = "--xla_backend_extra_options=foo=1"
+    monkeypatch.setenv("XLA_FLAGS", own)
+    assert not layout.single_kernel_loops() and os.environ["XLA_FLAGS"] == own
+    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.setattr(layout, "backend_started", lambda: True)
+    assert not layout.single_kernel_loops() and "XLA_FLAGS" not in os.environ
+    monkeypatch.setattr(layout, "backend_started", lambda: False)
+    monkeypatch.setattr(layout, "cpu_only", lambda: False)  # an accelerator: not its option
+    assert not layout.single_kernel_loops() and "XLA_FLAGS" not in os.environ
 
 
 def test_one_core_refuses_two_local_processes(tmp_path):
