@@ -606,16 +606,6 @@ class SafeInterrupts:
         return False
 
 
-_owns_process = False
-
-
-def owns_process() -> bool:
-    """Whether the running command is the whole process (:func:`run` with ``final``: a console
-    script or ``python -m``), not a function called from a Python program: only then may it
-    set process-wide options such as ``XLA_FLAGS`` (:func:`jaxftc.layout.single_kernel_loops`)."""
-    return _owns_process
-
-
 def run(func, args, final: bool = False) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
     decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
@@ -628,16 +618,17 @@ def run(func, args, final: bool = False) -> int:
         func: the command, ``func(args) -> int``.
         args: its argument.
         final: this process ends when ``run`` returns (a console script, ``argv`` from the
-            command line): a Ctrl-C during the interpreter's shutdown (JAX's exit handlers run
-            for up to a second) then also exits 130, instead of being ignored. Otherwise the
-            previous SIGINT handler is restored.
+            command line): its loops are then compiled as single kernels
+            (:func:`jaxftc.layout.single_kernel_loops`, a process-wide XLA option), and a Ctrl-C
+            during the interpreter's shutdown (JAX's exit handlers run for up to a second) also
+            exits 130, instead of being ignored. Otherwise the previous SIGINT handler is
+            restored and the process's XLA options are left as they are.
     """
     import signal
     import threading
 
-    global _sigint, _saved_note, _owns_process
+    global _sigint, _saved_note
 
-    _owns_process = final
     main_thread = threading.current_thread() is threading.main_thread()
     handler, previous = _Sigint(), None
     _saved_note = None
@@ -661,6 +652,10 @@ def run(func, args, final: bool = False) -> int:
         sys.unraisablehook = unraisable
     try:
         try:
+            if final:  # the whole process: before JAX starts its backend (children inherit it)
+                from .layout import single_kernel_loops
+
+                single_kernel_loops()  # imports JAX: after the handler is in place
             status = func(args)
             sys.stdout.flush()  # a full disk or a closed pipe on stdout: here, not at exit
         except Exception as e:

@@ -77,7 +77,9 @@ SINGLE_KERNEL_LOOPS = (
 )
 """The XLA:CPU option that compiles a loop (a rollout's ``lax.scan``) into one kernel: no
 dispatch of each step's kernels by the runtime, one thread per loop. The benchmarks' XLA mode
-``fused-loop``; it is faster at every batch size there and in the Monte Carlo's chunks."""
+``fused-loop``: the fastest there on one device at every batch size; 0.82x the Monte Carlo's
+chunks, 0.71x a short ``jaxftc tune``. :func:`jaxftc.commandline.run` sets it for every command
+run as a process."""
 
 
 def single_kernel_loops() -> bool:

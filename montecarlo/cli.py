@@ -32,7 +32,6 @@ from jaxftc.commandline import (
     enable_dtype,
     load_scenario_args,
     output_directory,
-    owns_process,
     tool_sections,
 )
 from jaxftc.commandline import run as run_cli
@@ -185,8 +184,6 @@ def worker_argv(directory: str, worker: int) -> list[str]:
 def command(args) -> int:
     """Validate, then run (Ctrl-C: stops after the current chunk or output file, exit 130;
     ``--resume`` completes the run)."""
-    if owns_process():  # before anything starts JAX's backend; the processes started inherit it
-        layout.single_kernel_loops()
     if args.worker is not None:
         return _work(args)
     cfg, directory, resume = resolve(args)

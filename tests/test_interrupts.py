@@ -75,8 +75,10 @@ def _resume(out: Path) -> None:
 def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_path):
     out = tmp_path / "mc"
     # 250 chunks: with one process per core (the default) the chunks go fast; the interrupt
-    # comes once both processes compute (a few chunks saved).
+    # comes once both processes compute (a few chunks saved). 20 s runs: a chunk takes long
+    # enough (tens of ms with single-kernel loops) that most are left when it comes.
     argv = ["--runs", "4000", "--chunk-size", "16", "--no-progress", "--out", str(out), *RUN]
+    argv += ["--set", "montecarlo.duration=20"]
     proc = _start("montecarlo.cli", argv)
     chunks = out / "chunks"
     _wait_for(lambda: chunks.is_dir() and len(list(chunks.glob("c*.npz"))) >= 4, proc)
