@@ -29,7 +29,9 @@ NumPy and python-control (discrete) against jaxftc on the same noise realisation
 RK4 and an adaptive solver can agree to a stated tolerance.
 
 Each dtype runs in its own interpreter with as many XLA CPU devices as logical cores. Writes
-``closed_loop_throughput.{md,json,png}`` under ``--out``.
+``closed_loop_throughput.{md,json,png}`` under ``--out``. Goal lines, per XLA mode: the rollout
+at least 5x the NumPy loop at every batch in both dtypes (issue 5; issue 12 keeps it for
+float64) and at least 10x in float32 (issue 12); at least 1000x python-control per step.
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as cm  # noqa: E402
 
-GOAL_NUMPY = 5.0
+GOAL_NUMPY = 5.0  # issue 5, both dtypes; issue 12 keeps it for float64
+GOAL_NUMPY_FLOAT32 = 10.0  # issue 12: float32, every batch
 GOAL_PYTHON_CONTROL = 1000.0
 SAMPLE_TIME = 1e-3
 # Cross-check tolerances: max |difference| of each state component / (1 + max |component|).
@@ -384,14 +387,24 @@ def main(argv=None) -> int:
     goals = []
     for mode in MODES:
         for dtype in ("float32", "float64"):
+            issues = "issue 5" if dtype == "float32" else "issues 5 and 12"
             goals.append(
                 cm.ratio_goal(
-                    f"{dtype} rollout / NumPy batched RK4 at equal batch",
+                    f"{dtype} rollout / NumPy batched RK4 at equal batch ({issues})",
                     results[dtype, mode]["rows"],
                     GOAL_NUMPY,
                     mode,
                 )
             )
+            if dtype == "float32":
+                goals.append(
+                    cm.ratio_goal(
+                        "float32 rollout / NumPy batched RK4 at equal batch (issue 12)",
+                        results[dtype, mode]["rows"],
+                        GOAL_NUMPY_FLOAT32,
+                        mode,
+                    )
+                )
     labels = {
         "discrete": "python-control, one discrete-time nlsys (RK4 inside)",
         "continuous": "python-control, continuous nlsys + solve_ivp per sample (ZOH)",

@@ -77,9 +77,10 @@ SINGLE_KERNEL_LOOPS = (
 )
 """The XLA:CPU option that compiles a loop (a rollout's ``lax.scan``) into one kernel: no
 dispatch of each step's kernels by the runtime, one thread per loop. The benchmarks' XLA mode
-``fused-loop``: the fastest there on one device at every batch size; 0.82x the Monte Carlo's
-chunks, 0.71x a short ``jaxftc tune``. :func:`jaxftc.commandline.run` sets it for every command
-run as a process."""
+``fused-loop``: in the closed-loop benchmark the fastest one-device mode from B = 1 to a few
+hundred runs (10-40x at B = 1), about even at thousands; measured interleaved, 0.82x the Monte
+Carlo's chunks and 0.71x a short ``jaxftc tune``. :func:`jaxftc.commandline.run` sets it for
+every command run as a process."""
 
 
 def single_kernel_loops() -> bool:

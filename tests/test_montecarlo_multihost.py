@@ -131,10 +131,10 @@ def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
 
 
 def test_the_users_backend_options_are_left_alone_and_float64_agrees(tmp_path, single_rows):
-    """XLA_FLAGS that already pass backend options are not touched (here they set another
-    loop threshold, so the loops compile another way), and float64 runs compiled either way
-    agree to 1e-12."""
-    own = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+    """XLA_FLAGS that already pass backend options are not touched (here XLA's own default
+    loop threshold, 1024 bytes: the loops compile XLA's default way), and float64 runs
+    compiled either way agree to 1e-12."""
+    own = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
     out = tmp_path / "own"
     done = subprocess.run(
         [sys.executable, *ARGS, *F64, "--local-processes", "1", "--out", str(out)],
