@@ -18,6 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from jaxftc import layout
 from jaxftc.commandline import (
     ArgumentParser,
     add_scenario_options,
@@ -225,8 +226,6 @@ def command(args) -> int:
     """Validate, then run. By default the jobs are shared by one pinned process per usable
     core (:mod:`jaxftc.layout`; this one is the first and writes the leaderboard): started
     here, each claims whole jobs (a tuning, a Monte Carlo) through files in ``DIR/claims``."""
-    from jaxftc import layout
-
     if args.worker is not None:
         layout.pin_worker()
         processes = 1
@@ -242,8 +241,6 @@ def command(args) -> int:
 
 
 def _command(args, processes: int) -> int:
-    from jaxftc import layout
-
     cfg, scenarios, mc_tables, directory, resume, tables = resolve(args)
     out = output_directory(directory, "--resume" if resume else "--out")
     dtypes = {s.simulation.dtype for s in scenarios.values()}

@@ -98,9 +98,9 @@ def single_kernel_loops() -> bool:
     Returns:
         Whether the option is in effect for the programs this process compiles from now on.
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if SINGLE_KERNEL_LOOPS in flags.split():
+    if single_kernel_loops_in_effect():
         return True
+    flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_extra_options" in flags or backend_started() or not cpu_only():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_KERNEL_LOOPS}".strip()

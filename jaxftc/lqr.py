@@ -66,6 +66,13 @@ def _jacobians_at(plant: Plant, p, x0, u0):
     return jax.jacfwd(f, argnums=0)(x0, u0), jax.jacfwd(f, argnums=1)(x0, u0)
 
 
+def _weights(state_weight, input_weight) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, R)`` as float64 matrices: ``Q`` from an ``(n,)`` diagonal or an ``(n, n)``
+    matrix, ``R`` ``(1, 1)``."""
+    q = np.asarray(state_weight, np.float64)
+    return np.diag(q) if q.ndim == 1 else q, np.atleast_2d(np.asarray(input_weight, np.float64))
+
+
 def gain(plant: Plant, params, state_weight, input_weight):
     """LQR gain on the linearisation of ``plant`` with ``params`` (the controller's model).
 
@@ -81,9 +88,7 @@ def gain(plant: Plant, params, state_weight, input_weight):
     import scipy.linalg
 
     a, b = linearize(plant, params)
-    q = np.asarray(state_weight, np.float64)
-    q = np.diag(q) if q.ndim == 1 else q
-    r = np.atleast_2d(np.asarray(input_weight, np.float64))
+    q, r = _weights(state_weight, input_weight)
     # What control.lqr(a, b, q, r) computes by its SciPy method (tests/test_lqr.py checks the
     # two agree): the stabilising Riccati solution X, K = R^-1 B' X, poles eig(A - B K).
     x = scipy.linalg.solve_continuous_are(a, b, q, r)
@@ -139,12 +144,11 @@ def check(plant: Plant, params, state_weight, input_weight) -> None:
             or the nominal plant (see :func:`jaxftc.care.check_problem`).
     """
     a, b = linearize(plant, params)
-    q = np.asarray(state_weight, np.float64)
-    q = np.diag(q) if q.ndim == 1 else q
+    q, r = _weights(state_weight, input_weight)
     names = {
         "Q": "controller.state_weight",
         "R": "controller.input_weight",
         "A": f"the nominal {plant.name}'s A",
         "B": "B",
     }
-    care.check_problem(a, b, q, np.atleast_2d(np.asarray(input_weight, np.float64)), names)
+    care.check_problem(a, b, q, r, names)
