@@ -4,7 +4,7 @@
 - Median and percentiles: distribution-free interval from order statistics (the binomial
   count of samples below the quantile, normal approximation to its ranks).
 - Standard deviation: percentile bootstrap (``scipy.stats.bootstrap``, ``B = 400`` resamples,
-  fixed seed, vectorised).
+  fixed seed, vectorised in batches of at most :data:`BOOTSTRAP_BATCH_BYTES`).
 - Proportions (failure rate, win rate): Wilson score interval.
 
 Failed runs (diverged or non-finite) are left out of metric statistics and counted in the
@@ -19,6 +19,15 @@ from typing import Any
 import numpy as np
 
 Z95 = 1.959963984540054
+
+BOOTSTRAP_RESAMPLES = 400
+BOOTSTRAP_BATCH_BYTES = 2**25
+"""The most memory one vectorised call of a std bootstrap's statistic may take (the resampled
+data, float64). SciPy's default is all resamples at once: ``(samples, 400, runs)``, 0.4 GB for
+the 12 same-size samples of a 10,000-run summary, and memory a process has not touched before
+is slow to get on a virtual machine (the first touch of 1 GiB took 8.7 s on the 2-core
+development VM, a second 0.2 s): that was most of a summary's time. ``scipy.stats.bootstrap``'s
+``batch`` bounds it without changing the resamples (the same numbers, drawn in turn)."""
 
 
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -72,11 +81,13 @@ def describe_many(samples, rng_seed: int = 0) -> list[dict[str, Any]]:
         # Centred (the std is shift-invariant), the sums of a single pass (np.std's
         # temporaries of every resample were most of a summary's time) lose nothing.
         data = np.stack([xs[i] - xs[i].mean() for i in rows])
+        batch = BOOTSTRAP_BATCH_BYTES // (data.itemsize * data.size)
         res = bootstrap(
             (data,),
             _std_last_axis,
             vectorized=True,
-            n_resamples=400,
+            n_resamples=BOOTSTRAP_RESAMPLES,
+            batch=min(max(batch, 1), BOOTSTRAP_RESAMPLES),
             method="percentile",
             rng=np.random.default_rng(rng_seed),
             axis=-1,

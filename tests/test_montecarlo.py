@@ -285,11 +285,24 @@ def test_wilson_and_quantile_intervals_against_closed_forms():
     assert fit["slope"] == pytest.approx(3) and fit["intercept"] == pytest.approx(2)
 
 
-def test_batched_std_intervals_are_scipy_bootstrap_of_np_std_per_sample():
+@pytest.mark.parametrize("batch_bytes", [None, 3 * 500 * 8 * 7])
+def test_batched_std_intervals_are_scipy_bootstrap_of_np_std_per_sample(batch_bytes, monkeypatch):
     """describe_many batches the std bootstraps of equal-size samples and uses a one-pass std:
-    each interval is still scipy.stats.bootstrap of np.std on that sample alone."""
+    each interval is still scipy.stats.bootstrap of np.std on that sample alone (all 400
+    resamples in one call), also when the memory bound splits the resamples into calls of 7
+    (the three 500-run samples: 57 calls of 7 and one of 1)."""
     from scipy.stats import bootstrap
 
+    if batch_bytes is not None:
+        monkeypatch.setattr(stats, "BOOTSTRAP_BATCH_BYTES", batch_bytes)
+    shapes = []
+    one_pass = stats._std_last_axis
+
+    def recorded(v, axis=-1):
+        shapes.append(v.shape)
+        return one_pass(v, axis)
+
+    monkeypatch.setattr(stats, "_std_last_axis", recorded)
     rng = np.random.default_rng(3)
     samples = [rng.lognormal(-3, 0.3, size=500) for _ in range(3)] + [
         rng.normal(5, 0.1, size=200),  # another size: another batch; mean >> std
@@ -297,6 +310,7 @@ def test_batched_std_intervals_are_scipy_bootstrap_of_np_std_per_sample():
         np.array([1.0]),  # one run: no interval
     ]
     got = stats.describe_many(samples)
+    batched = list(shapes)
     for x, d in zip(samples, got, strict=True):
         alone = stats.describe(x)
         assert {k: v for k, v in d.items() if k != "std_ci"} == {
@@ -318,6 +332,9 @@ def test_batched_std_intervals_are_scipy_bootstrap_of_np_std_per_sample():
         np.testing.assert_allclose(d["std_ci"], (ref.low, ref.high), rtol=1e-12, atol=0)
         assert d["std_ci"][0] < np.std(x, ddof=1) < d["std_ci"][1]
         assert d["median"] == np.median(x) and d["p95"] == np.quantile(x, 0.95)
+    resamples = [shape[1] for shape in batched if shape[-1] == 500]  # (samples, resamples, runs)
+    assert sum(resamples) == 400
+    assert max(resamples) == (7 if batch_bytes else 400)
 
 
 def test_sin_cos_matches_numpy():
