@@ -21,13 +21,15 @@ import numpy as np
 Z95 = 1.959963984540054
 
 BOOTSTRAP_RESAMPLES = 400
-BOOTSTRAP_BATCH_BYTES = 2**25
+BOOTSTRAP_BATCH_BYTES = 2**23
 """The most memory one vectorised call of a std bootstrap's statistic may take (the resampled
-data, float64). SciPy's default is all resamples at once: ``(samples, 400, runs)``, 0.4 GB for
-the 12 same-size samples of a 10,000-run summary, and memory a process has not touched before
-is slow to get on a virtual machine (the first touch of 1 GiB took 8.7 s on the 2-core
-development VM, a second 0.2 s): that was most of a summary's time. ``scipy.stats.bootstrap``'s
-``batch`` bounds it without changing the resamples (the same numbers, drawn in turn)."""
+data, float64: 8 MiB, 8 resamples of 12 samples of 10,000 runs). SciPy's default is all
+resamples at once: ``(samples, 400, runs)``, 0.4 GB for the 12 same-size samples of a
+10,000-run summary, and memory a process has not touched before is slow to get on a virtual
+machine (the first touch of 1 GiB took 8.7 s on the 2-core development VM, a second 0.2 s):
+that was most of a summary's time (9.7 s of the 10,000-run command's 9.8 s tail; 3.1 s with
+32 MiB batches, 1.4 s with 8 MiB). ``scipy.stats.bootstrap``'s ``batch`` bounds it without
+changing the resamples (the same numbers, drawn in turn)."""
 
 
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
