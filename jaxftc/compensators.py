@@ -60,10 +60,14 @@ def model_velocity_update(
     return decay * filtered + (1.0 - decay) * measured
 
 
-def model_friction(filtered_velocity: Array, p: ModelCompensatorParams) -> Array:
+def model_friction(
+    filtered_velocity: Array, p: ModelCompensatorParams, smooth: bool | None = None
+) -> Array:
     """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N (without the
-    constant ``p.offset``, which the rollout adds where the scenario has one)."""
-    return p.coulomb * smooth_sign(filtered_velocity, p.smoothing) + p.viscous * filtered_velocity
+    constant ``p.offset``, which the rollout adds where the scenario has one). ``smooth``:
+    :func:`jaxftc.friction.smooth_sign`'s static choice (``None``: by ``p.smoothing > 0``)."""
+    sign = smooth_sign(filtered_velocity, p.smoothing, smooth)
+    return p.coulomb * sign + p.viscous * filtered_velocity
 
 
 def one_hot(kind: str, dtype=jnp.float32) -> Array:

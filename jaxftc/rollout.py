@@ -80,6 +80,14 @@ class LoopConfig:
     """Whether the constant friction offset (and the model compensator's) is added: a non-zero
     ``friction.offset`` or ``compensator.model_offset`` at build, or a distribution that draws
     the offset. Otherwise those two leaves are not read (they cost about 7 % per step)."""
+    smooth_friction: bool | None = False
+    """Whether ``sign(v)`` in the plant's friction and the model compensator is
+    ``tanh(v / friction.smoothing)``: ``friction.smoothing > 0`` at build. Static, so that the
+    exact friction (smoothing 0, the default) computes no ``tanh`` per stage (about 5 % of a
+    step); on a loop built with smoothing 0 the ``smoothing`` leaves are not read, and one
+    built with smoothing > 0 needs it to stay > 0. ``None`` decides by the leaves' values
+    (both computed, one selected: the same numbers), for a loop whose smoothing changes after
+    build (``loop.with_config(smooth_friction=None)``)."""
     limited_states: tuple[int, ...] = ()
     """The states checked against ``state_limit`` (its finite entries at build; the limits
     themselves are leaves). Fixed at build so that unchecked states cost nothing per step."""
@@ -284,6 +292,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         feedforward=s.reference.feedforward,
         lqr=s.controller.gain is None,
         saturated=math.isfinite(s.controller.max_input),
+        smooth_friction=fr.smoothing > 0,
         friction_offset=fr.offset != 0 or cp.model_offset not in (None, 0.0),
         limited_states=tuple(j for j, v in enumerate(s.simulation.state_limit) if math.isfinite(v)),
         estimators=(estimators.get(cp.kind),) if cp.kind in compensators.RIVALS else (),
@@ -371,7 +380,7 @@ def _round(value: float) -> float:
 def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:
     """The friction force on the plant at state ``x`` and friction state ``z`` (with offset)."""
     v = x[cfg.plant.velocity_index]
-    force = friction.friction_force(cfg.friction_model, v, z, p.friction)
+    force = friction.friction_force(cfg.friction_model, v, z, p.friction, cfg.smooth_friction)
     return force + p.friction_offset if cfg.friction_offset else force
 
 
@@ -381,10 +390,9 @@ def _plant_rhs(cfg: LoopConfig, p: LoopParams, w: tuple, u: Array, d: Array) -> 
     n = cfg.plant.n_states
     x, z = w[:n], w[n]
     # Without the constant offset: integrate_plant takes it out of u once per sample.
-    f = friction.friction_force(cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction)
-    dz = friction.friction_state_rate(
-        cfg.friction_model, x[cfg.plant.velocity_index], z, p.friction
-    )
+    v = x[cfg.plant.velocity_index]
+    f = friction.friction_force(cfg.friction_model, v, z, p.friction, cfg.smooth_friction)
+    dz = friction.friction_state_rate(cfg.friction_model, v, z, p.friction, cfg.smooth_friction)
     return (*cfg.plant.vector_field(x, u, f, d, p.plant), dz)
 
 
@@ -522,7 +530,7 @@ def _simulate(
         v_model = compensators.model_velocity_update(
             c.model_velocity, xm[vi], p.model_compensator, p.sample_time, decay=model_decay
         )
-        f_model = compensators.model_friction(v_model, p.model_compensator)
+        f_model = compensators.model_friction(v_model, p.model_compensator, cfg.smooth_friction)
         if cfg.friction_offset:
             f_model = f_model + p.model_compensator.offset
         f_true = plant_friction(cfg, p, x, z)

@@ -75,6 +75,27 @@ def test_lugre_presliding_is_a_spring():
     np.testing.assert_allclose(force_at_rest, p.lugre_stiffness * dx, rtol=2e-2)
 
 
+@pytest.mark.parametrize("model", ["stribeck", "coulomb_viscous", "lugre"])
+@pytest.mark.parametrize("smoothing", [0.0, 1e-3])
+def test_static_smooth_choice_is_the_traced_one(model, smoothing):
+    """``smooth=`` fixed at trace time gives what the traced choice on ``p.smoothing`` gives,
+    values and velocity gradients, for both settings."""
+    p = params(smoothing)
+    z = jnp.full_like(V, 1e-5)
+    smooth = smoothing > 0
+    for fn in (friction.friction_force, friction.friction_state_rate):
+        np.testing.assert_array_equal(fn(model, V, z, p, smooth), fn(model, V, z, p))
+
+        def grad(s, fn=fn):
+            return jax.vmap(jax.grad(lambda v: fn(model, v, 1e-5, p, s)))(V)
+
+        np.testing.assert_array_equal(grad(smooth), grad(None))
+    if smooth:  # and the static choice is really the tanh (not the sign)
+        np.testing.assert_allclose(
+            friction.smooth_sign(V, p.smoothing, True), np.tanh(np.asarray(V) / 1e-3), rtol=1e-12
+        )
+
+
 def test_unknown_model_is_refused():
     with pytest.raises(ValueError, match="not one of"):
         friction.friction_force("dahl", V, V, params())

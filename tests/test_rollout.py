@@ -111,6 +111,32 @@ def test_vmap_over_a_parameter_and_over_compensators(short_loop):
     assert len(set(np.round(np.asarray(by_comp.tracking_rmse), 12))) == 3
 
 
+@pytest.mark.parametrize("smoothing", [0.0, 1e-3])
+def test_static_smoothing_choice_changes_no_number(smoothing):
+    """build fixes sign/tanh statically (``smooth_friction``); deciding by the traced
+    smoothing leaves instead (``None``) gives the same trajectory and metrics up to float64
+    rounding (the two programs fuse differently), with the LuGre model too (whose bristle rate
+    has the sign), and the flag follows the scenario."""
+    for model, substeps in (("stribeck", 1), ("lugre", 8)):
+        s = jaxftc.Scenario().with_overrides(
+            {
+                **SHORT,
+                "friction.smoothing": smoothing,
+                "friction.model": model,
+                "simulation.substeps": substeps,
+            }
+        )
+        loop = jaxftc.build(s)
+        assert loop.config.smooth_friction is (smoothing > 0)
+        run = jax.jit(jaxftc.rollout)
+        key = jax.random.key(5)
+        static = run(loop, key)
+        traced = run(loop.with_config(smooth_friction=None), key)
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12), static, traced
+        )
+
+
 def smooth_loss_setup():
     s = jaxftc.Scenario().with_overrides(
         {**SHORT, "friction.smoothing": 1e-3, "simulation.duration": 1.5}
