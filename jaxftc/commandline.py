@@ -618,8 +618,9 @@ def run(func, args, final: bool = False) -> int:
         func: the command, ``func(args) -> int``.
         args: its argument.
         final: this process ends when ``run`` returns (a console script, ``argv`` from the
-            command line): its loops are then compiled as single kernels
-            (:func:`jaxftc.layout.single_kernel_loops`, a process-wide XLA option), and a Ctrl-C
+            command line): its loops are then compiled as single kernels, over 512-bit vectors
+            where the CPU has them (:func:`jaxftc.layout.single_kernel_loops`,
+            :func:`jaxftc.layout.wide_vectors`: process-wide XLA options), and a Ctrl-C
             during the interpreter's shutdown (JAX's exit handlers run for up to a second) also
             exits 130, instead of being ignored. Otherwise the previous SIGINT handler is
             restored and the process's XLA options are left as they are.
@@ -653,9 +654,10 @@ def run(func, args, final: bool = False) -> int:
     try:
         try:
             if final:  # the whole process: before JAX starts its backend (children inherit it)
-                from .layout import single_kernel_loops
+                from .layout import single_kernel_loops, wide_vectors
 
                 single_kernel_loops()  # imports JAX: after the handler is in place
+                wide_vectors()
             status = func(args)
             sys.stdout.flush()  # a full disk or a closed pipe on stdout: here, not at exit
         except Exception as e:

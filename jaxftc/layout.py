@@ -112,9 +112,64 @@ def single_kernel_loops_in_effect() -> bool:
     return SINGLE_KERNEL_LOOPS in os.environ.get("XLA_FLAGS", "").split()
 
 
+WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"
+"""The XLA:CPU option that vectorises kernels over 512-bit registers (16 float32 or 8 float64
+lanes) where XLA's default is 256 bits. On the AVX-512 development VM (one pinned core, the
+cart-pole rollout, counter noise): 0.70-0.85x the time per run-step from B = 64 to 4096 in both
+dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), even at B = 1; measured
+interleaved, 0.76x the Monte Carlo's chunks. A rollout step is long chains of dependent
+element-wise operations, so twice the lanes per instruction is nearly twice the work per
+chain. :func:`jaxftc.commandline.run` sets it beside :data:`SINGLE_KERNEL_LOOPS` on CPUs
+with AVX-512 (:func:`has_avx512`)."""
+
+
+def has_avx512() -> bool:
+    """Whether this machine's CPUs have AVX-512 (``avx512f`` in ``/proc/cpuinfo``; ``False``
+    where that cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def wide_vectors() -> bool:
+    """Vectorise this process's kernels over 512-bit registers (:data:`WIDE_VECTORS`, added to
+    ``XLA_FLAGS``; processes started from here inherit it), on a CPU-only JAX whose backend has
+    not started yet, on CPUs with AVX-512, unless the user's ``XLA_FLAGS`` choose a vector
+    width.
+
+    Results: float64 agrees with 256-bit vectors to rounding; float32 differs at float32
+    rounding, as for :func:`single_kernel_loops` (1,000 default Monte Carlo runs: 91 % of the
+    run metrics equal to the bit, 0.2 % different by more than 1e-3 relative, the largest by
+    1.5 %).
+
+    Returns:
+        Whether the option is in effect for the programs this process compiles from now on.
+    """
+    if wide_vectors_in_effect():
+        return True
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_prefer_vector_width" in flags or backend_started() or not cpu_only():
+        return False
+    if not has_avx512():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {WIDE_VECTORS}".strip()
+    return True
+
+
+def wide_vectors_in_effect() -> bool:
+    """Whether this process's ``XLA_FLAGS`` hold :data:`WIDE_VECTORS` (``run.json``)."""
+    return WIDE_VECTORS in os.environ.get("XLA_FLAGS", "").split()
+
+
 def loops_text() -> str:
     """How loops compile, in words (first progress line)."""
-    return "loops as single kernels" if single_kernel_loops_in_effect() else "default XLA loops"
+    text = "loops as single kernels" if single_kernel_loops_in_effect() else "default XLA loops"
+    return f"{text}, 512-bit vectors" if wide_vectors_in_effect() else text
 
 
 def choose(requested: int | None, coordinated: bool = False) -> int:

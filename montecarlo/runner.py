@@ -12,7 +12,12 @@ import jax
 
 import jaxftc
 from jaxftc import estimators
-from jaxftc.layout import layout_text, loops_text, single_kernel_loops_in_effect
+from jaxftc.layout import (
+    layout_text,
+    loops_text,
+    single_kernel_loops_in_effect,
+    wide_vectors_in_effect,
+)
 from jaxftc.provenance import record, write_json
 
 from . import report, store
@@ -244,6 +249,7 @@ def run(
                 dtype=cfg.dtype,
                 layout=layout,
                 single_kernel_loops=single_kernel_loops_in_effect(),
+                wide_vectors=wide_vectors_in_effect(),
                 devices=[str(d) for d in engine.devices],
                 processes=jax.process_count() if jax.process_count() > 1 else processes,
                 chunk_size=c,

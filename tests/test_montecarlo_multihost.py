@@ -13,7 +13,8 @@ import sys
 import numpy as np
 import pytest
 
-from jaxftc.layout import SINGLE_KERNEL_LOOPS
+from jaxftc import layout
+from jaxftc.layout import SINGLE_KERNEL_LOOPS, WIDE_VECTORS
 
 ARGS = [
     "-m",
@@ -97,6 +98,9 @@ def _single(dtype, tmp_path_factory):
         # The command compiles its loops as single kernels, and says so.
         assert run["single_kernel_loops"] is True
         assert SINGLE_KERNEL_LOOPS in run["machine"]["xla_flags"].split()
+        # and over 512-bit vectors where the CPU has them
+        assert run["wide_vectors"] is layout.has_avx512()
+        assert (WIDE_VECTORS in run["machine"]["xla_flags"].split()) is layout.has_avx512()
         _SINGLE[dtype] = out
     return _SINGLE[dtype]
 
@@ -131,10 +135,13 @@ def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
 
 
 def test_the_users_backend_options_are_left_alone_and_float64_agrees(tmp_path, single_rows):
-    """XLA_FLAGS that already pass backend options are not touched (here XLA's own default
-    loop threshold, 1024 bytes: the loops compile XLA's default way), and float64 runs
-    compiled either way agree to 1e-12."""
-    own = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
+    """XLA_FLAGS that already pass backend options or a vector width are not touched (here
+    XLA's own defaults, a 1024-byte loop threshold and 256-bit vectors: the loops compile XLA's
+    default way), and float64 runs compiled either way agree to 1e-12."""
+    own = (
+        "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
+        " --xla_cpu_prefer_vector_width=256"
+    )
     out = tmp_path / "own"
     done = subprocess.run(
         [sys.executable, *ARGS, *F64, "--local-processes", "1", "--out", str(out)],
@@ -145,14 +152,12 @@ def test_the_users_backend_options_are_left_alone_and_float64_agrees(tmp_path, s
     )
     assert done.returncode == 0, done.stderr
     run = json.loads((out / "run.json").read_text())
-    assert run["single_kernel_loops"] is False
+    assert run["single_kernel_loops"] is False and run["wide_vectors"] is False
     assert run["machine"]["xla_flags"] == own
     _assert_same_runs(_rows(out / "runs.csv"), single_rows)
 
 
 def test_single_kernel_loops_only_before_the_backend_and_not_over_the_users(monkeypatch):
-    from jaxftc import layout
-
     monkeypatch.setattr(layout, "backend_started", lambda: False)
     monkeypatch.setattr(layout, "cpu_only", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_min_max=false")
@@ -172,6 +177,27 @@ def test_single_kernel_loops_only_before_the_backend_and_not_over_the_users(monk
     monkeypatch.setattr(layout, "backend_started", lambda: False)
     monkeypatch.setattr(layout, "cpu_only", lambda: False)  # an accelerator: not its option
     assert not layout.single_kernel_loops() and "XLA_FLAGS" not in os.environ
+
+
+def test_wide_vectors_only_on_avx512_before_the_backend_and_not_over_the_users(monkeypatch):
+    monkeypatch.setattr(layout, "backend_started", lambda: False)
+    monkeypatch.setattr(layout, "cpu_only", lambda: True)
+    monkeypatch.setattr(layout, "has_avx512", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", SINGLE_KERNEL_LOOPS)
+    assert layout.wide_vectors() and layout.wide_vectors()  # once only
+    assert os.environ["XLA_FLAGS"].split() == [SINGLE_KERNEL_LOOPS, WIDE_VECTORS]
+    assert layout.loops_text() == "loops as single kernels, 512-bit vectors"
+    own = "--xla_cpu_prefer_vector_width=128"
+    monkeypatch.setenv("XLA_FLAGS", own)
+    assert not layout.wide_vectors() and os.environ["XLA_FLAGS"] == own
+    monkeypatch.delenv("XLA_FLAGS")
+    for rule in ("has_avx512", "cpu_only"):  # no AVX-512; an accelerator
+        monkeypatch.setattr(layout, rule, lambda: False)
+        assert not layout.wide_vectors() and "XLA_FLAGS" not in os.environ
+        monkeypatch.setattr(layout, rule, lambda: True)
+    monkeypatch.setattr(layout, "backend_started", lambda: True)
+    assert not layout.wide_vectors() and "XLA_FLAGS" not in os.environ
+    assert layout.loops_text() == "default XLA loops"
 
 
 def test_one_core_refuses_two_local_processes(tmp_path):
