@@ -19,6 +19,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from jaxftc import layout as _layout
+
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results"
 QUICK_OUT = DEFAULT_OUT / "quick"
@@ -35,13 +37,25 @@ FUSED_LOOP_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_thr
 # rollout's ~70 small kernels per step the hand-offs between threads cost more than they save: a
 # worker pinned to one core (``sched_setaffinity``, one XLA device) runs them in sequence, and is
 # also the equal-resources comparison with single-threaded NumPy.
-XLA_MODES = {"default": "", "fused-loop": FUSED_LOOP_FLAG, "one-core": ""}
+# The `commands` mode: what jaxftc's commands set in their own processes (jaxftc.layout), the
+# fused loop and, on a CPU with AVX-512, 512-bit vectors (elsewhere it is `fused-loop`'s flags).
+COMMANDS_FLAGS = " ".join(
+    [_layout.SINGLE_KERNEL_LOOPS] + ([_layout.WIDE_VECTORS] if _layout.has_avx512() else [])
+)
+XLA_MODES = {
+    "default": "",
+    "fused-loop": FUSED_LOOP_FLAG,
+    "one-core": "",
+    "commands": COMMANDS_FLAGS,
+}
 PINNED_MODES = ("one-core",)
 MODES_NOTE = (
     "XLA `default`: no flags; `fused-loop`: "
     f"`XLA_FLAGS={FUSED_LOOP_FLAG}` (the scan compiled into one kernel); `one-core`: no flags, "
     "the worker process pinned to one logical CPU (`sched_setaffinity`, 1 XLA device), so XLA "
-    "runs a step's kernels in sequence on one thread, as NumPy does."
+    "runs a step's kernels in sequence on one thread, as NumPy does; `commands`: "
+    f"`XLA_FLAGS={COMMANDS_FLAGS}`, what jaxftc's commands set in their processes "
+    "(`jaxftc.layout`: `fused-loop` and, on a CPU with AVX-512, 512-bit vectors)."
 )
 
 
@@ -193,7 +207,7 @@ def per_mode_line(title: str, per_mode: dict[str, dict[int, float]]) -> str:
     )
 
 
-MODE_STYLES = {"default": "-", "fused-loop": "--", "one-core": ":"}
+MODE_STYLES = {"default": "-", "fused-loop": "--", "one-core": ":", "commands": "-."}
 
 
 def plot_modes(
