@@ -98,18 +98,29 @@ def single_kernel_loops() -> bool:
     Returns:
         Whether the option is in effect for the programs this process compiles from now on.
     """
-    if single_kernel_loops_in_effect():
-        return True
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_extra_options" in flags or backend_started() or not cpu_only():
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_KERNEL_LOOPS}".strip()
-    return True
+    return _add_xla_flag(SINGLE_KERNEL_LOOPS, "xla_backend_extra_options")
 
 
 def single_kernel_loops_in_effect() -> bool:
     """Whether this process's ``XLA_FLAGS`` hold :data:`SINGLE_KERNEL_LOOPS` (``run.json``)."""
-    return SINGLE_KERNEL_LOOPS in os.environ.get("XLA_FLAGS", "").split()
+    return _in_effect(SINGLE_KERNEL_LOOPS)
+
+
+def _in_effect(flag: str) -> bool:
+    return flag in os.environ.get("XLA_FLAGS", "").split()
+
+
+def _add_xla_flag(flag: str, users_key: str, applies: Callable[[], bool] = lambda: True) -> bool:
+    # Into XLA_FLAGS (for this process's programs and its children's), while JAX's backend has
+    # not started, on a CPU-only JAX, where ``applies()``, unless the user's XLA_FLAGS already
+    # set ``users_key``.
+    if _in_effect(flag):
+        return True
+    flags = os.environ.get("XLA_FLAGS", "")
+    if users_key in flags or backend_started() or not cpu_only() or not applies():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+    return True
 
 
 WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"
@@ -150,20 +161,12 @@ def wide_vectors() -> bool:
     Returns:
         Whether the option is in effect for the programs this process compiles from now on.
     """
-    if wide_vectors_in_effect():
-        return True
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_prefer_vector_width" in flags or backend_started() or not cpu_only():
-        return False
-    if not has_avx512():
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {WIDE_VECTORS}".strip()
-    return True
+    return _add_xla_flag(WIDE_VECTORS, "xla_cpu_prefer_vector_width", has_avx512)
 
 
 def wide_vectors_in_effect() -> bool:
     """Whether this process's ``XLA_FLAGS`` hold :data:`WIDE_VECTORS` (``run.json``)."""
-    return WIDE_VECTORS in os.environ.get("XLA_FLAGS", "").split()
+    return _in_effect(WIDE_VECTORS)
 
 
 def loops_text() -> str:
