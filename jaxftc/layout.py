@@ -127,8 +127,8 @@ WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"
 """The XLA:CPU option that vectorises kernels over 512-bit registers (16 float32 or 8 float64
 lanes) where XLA's default is 256 bits. On the AVX-512 development VM (one pinned core, the
 cart-pole rollout, counter noise): 0.70-0.85x the time per run-step from B = 64 to 4096 in both
-dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), even at B = 1; measured
-interleaved, 0.76x the Monte Carlo's chunks. A rollout step is long chains of dependent
+dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), about even at B = 1; measured
+interleaved, 0.78x the 10,000-run Monte Carlo's chunks (median of 3 rounds). A rollout step is long chains of dependent
 element-wise operations, so twice the lanes per instruction is nearly twice the work per
 chain. :func:`jaxftc.commandline.run` sets it beside :data:`SINGLE_KERNEL_LOOPS` on CPUs
 with AVX-512 (:func:`has_avx512`)."""
