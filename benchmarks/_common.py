@@ -31,17 +31,15 @@ QUICK_OUT = DEFAULT_OUT / "quick"
 # buffers total less than ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default) is
 # compiled into one kernel instead. Raising the threshold compiles the whole scan into one
 # kernel: the per-step overhead disappears, which matters at small batch sizes.
-FUSED_LOOP_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+FUSED_LOOP_FLAG = _layout.SINGLE_KERNEL_LOOPS
 # Once a loop body's buffers exceed 512 bytes, XLA:CPU's thunk executor runs its independent
 # kernels concurrently on the process's thread pool (one thread per core it may use). For the
 # rollout's ~70 small kernels per step the hand-offs between threads cost more than they save: a
 # worker pinned to one core (``sched_setaffinity``, one XLA device) runs them in sequence, and is
 # also the equal-resources comparison with single-threaded NumPy.
-# The `commands` mode: what jaxftc's commands set in their own processes (jaxftc.layout), the
-# fused loop and, on a CPU with AVX-512, 512-bit vectors (elsewhere it is `fused-loop`'s flags).
-COMMANDS_FLAGS = " ".join(
-    [_layout.SINGLE_KERNEL_LOOPS] + ([_layout.WIDE_VECTORS] if _layout.has_avx512() else [])
-)
+# The `commands` mode: what jaxftc's commands set in their own processes, the fused loop and,
+# on a CPU with AVX-512, 512-bit vectors (elsewhere it is `fused-loop`'s flags).
+COMMANDS_FLAGS = _layout.command_xla_flags()
 XLA_MODES = {
     "default": "",
     "fused-loop": FUSED_LOOP_FLAG,

@@ -128,10 +128,10 @@ WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"
 lanes) where XLA's default is 256 bits. On the AVX-512 development VM (one pinned core, the
 cart-pole rollout, counter noise): 0.70-0.85x the time per run-step from B = 64 to 4096 in both
 dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), about even at B = 1; measured
-interleaved, 0.78x the 10,000-run Monte Carlo's chunks (median of 3 rounds). A rollout step is long chains of dependent
-element-wise operations, so twice the lanes per instruction is nearly twice the work per
-chain. :func:`jaxftc.commandline.run` sets it beside :data:`SINGLE_KERNEL_LOOPS` on CPUs
-with AVX-512 (:func:`has_avx512`)."""
+interleaved, 0.78x the 10,000-run Monte Carlo's chunks (median of 3 rounds). A rollout step is
+long chains of dependent element-wise operations, so twice the lanes per instruction is nearly
+twice the work per chain. :func:`jaxftc.commandline.run` sets it beside
+:data:`SINGLE_KERNEL_LOOPS` on CPUs with AVX-512 (:func:`has_avx512`)."""
 
 
 def has_avx512() -> bool:
@@ -167,6 +167,13 @@ def wide_vectors() -> bool:
 def wide_vectors_in_effect() -> bool:
     """Whether this process's ``XLA_FLAGS`` hold :data:`WIDE_VECTORS` (``run.json``)."""
     return _in_effect(WIDE_VECTORS)
+
+
+def command_xla_flags() -> str:
+    """The XLA flags a command adds on this machine where the user's ``XLA_FLAGS`` set none
+    of their options (:func:`single_kernel_loops`, :func:`wide_vectors`; the benchmarks'
+    ``commands`` mode)."""
+    return " ".join([SINGLE_KERNEL_LOOPS] + ([WIDE_VECTORS] if has_avx512() else []))
 
 
 def loops_text() -> str:

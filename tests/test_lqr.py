@@ -70,7 +70,7 @@ def test_gain_is_control_lqr_on_every_plant_and_weight():
     import jaxftc.plants as plants
 
     rng = np.random.default_rng(3)
-    for name in ("cart_pole", "two_mass", "linear_axis"):  # the shipped ones (tests add others)
+    for name in plants.SHIPPED:  # not plants.names(): tests register others
         model = plants.get(name)
         nominal = tuple(q.default for q in model.parameters)
         a, b = lqr.linearize(model, nominal)
