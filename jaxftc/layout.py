@@ -244,12 +244,21 @@ def check_count(flag: str, n: int | None) -> None:
         )
 
 
-def pin_first() -> None:
-    """Make this process the first of the layout: pinned to the first usable core, one XLA CPU
-    device. Must run before JAX starts its backend here."""
+def pin_first(now: bool = True) -> None:
+    """Make this process the first of the layout: one XLA CPU device, pinned to the first
+    usable core. Must run before JAX starts its backend here.
+
+    Args:
+        now: pin now; ``False``: later, by :func:`pin_every_thread`. JAX's thread pools then
+            start sized for every core, and XLA compiles on all of them: the first process
+            compiles the program that all load (``jaxftc montecarlo``) in 3.9 s instead of
+            6.3 s pinned (5.1 s pinned, then unpinned for the compile: XLA sized its compile
+            pool by the one core). The pinned process computes as fast either way.
+    """
     global _BEFORE_PIN
     cpus = usable_cpus()
-    pin(cpus[0])
+    if now:
+        pin(cpus[0])
     _BEFORE_PIN = cpus
     import jax
 
@@ -263,6 +272,23 @@ def unpin() -> None:
     if _BEFORE_PIN is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(_BEFORE_PIN))
     _BEFORE_PIN = None
+
+
+def pin_every_thread() -> None:
+    """Pin every thread of this process (Linux: ``/proc/self/task``; elsewhere the calling
+    one) to the first usable core: after :func:`pin_first` with ``now=False``, once the work
+    that uses every core is done."""
+    if _BEFORE_PIN is None or not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]
+    for tid in threads:
+        try:
+            os.sched_setaffinity(tid, {_BEFORE_PIN[0]})
+        except OSError:  # the thread ended meanwhile
+            pass
 
 
 def pin_worker() -> None:
@@ -281,13 +307,16 @@ def parent_gone() -> bool:
 class LocalProcesses:
     """Processes ``1 .. P-1`` of a layout (``argv_of(i)`` is process ``i``'s command line),
     each pinned to its own core by itself (:func:`pin_worker`); this one is process 0, pinned
-    to the first core (:func:`pin_first`, unless done already). Must start before JAX starts its
-    backend here, or after :func:`pin_first`. Each one's stderr goes to a temporary file, shown
+    to the first core (:func:`pin_first`, unless done already; ``pin_later``: by
+    :func:`pin_every_thread`, after the work that uses every core). Must start before JAX starts
+    its backend here, or after :func:`pin_first`. Each one's stderr goes to a temporary file, shown
     when it fails. They run in sessions of their own, so that Ctrl-C reaches this process
     alone: it asks them to stop (:meth:`stop`); and each stops by itself, after its current
     piece of work, when this process is gone (:func:`parent_gone`)."""
 
-    def __init__(self, argv_of: Callable[[int], list[str]], processes: int):
+    def __init__(
+        self, argv_of: Callable[[int], list[str]], processes: int, pin_later: bool = False
+    ):
         import tempfile
 
         self.usable = usable_cpus()
@@ -318,7 +347,7 @@ class LocalProcesses:
 
         at_quit(self.interrupt)  # a quit-at-once (a Ctrl-C in an import, a second one) too
         if not backend_started():
-            pin_first()
+            pin_first(now=not pin_later)
 
     def release(self) -> None:
         """Let this process use every usable core again (the others have exited)."""

@@ -199,9 +199,9 @@ def command(args) -> int:
             directory, "--resume" if resume else "--out", files=FILES, dirs=("chunks",)
         )
     enable_dtype(cfg.dtype)
-    enable_compilation_cache(write=not args.process_id)
+    cached = enable_compilation_cache(write=not args.process_id) is not None
     with SafeInterrupts("montecarlo") as interrupts:
-        return _command_and_processes(args, cfg, directory, resume, interrupts)
+        return _command_and_processes(args, cfg, directory, resume, interrupts, cached)
 
 
 def _work(args) -> int:
@@ -209,7 +209,8 @@ def _work(args) -> int:
     layout.pin_worker()
     cfg, directory, _ = resolve(args)
     enable_dtype(cfg.dtype)
-    enable_compilation_cache(write=False)  # the first process writes what all compile
+    # The first process compiles the chunk program and writes it there; this one loads it.
+    cached = enable_compilation_cache(write=False) is not None
     from .runner import work
 
     def check():
@@ -218,11 +219,18 @@ def _work(args) -> int:
 
     with SafeInterrupts("montecarlo") as interrupts:
         # Process 1 also draws figures, shared with the first process (run: plots_elsewhere).
-        work(cfg, directory, check_interrupt=check, plots=args.worker == 1, process=args.worker)
+        work(
+            cfg,
+            directory,
+            check_interrupt=check,
+            plots=args.worker == 1,
+            process=args.worker,
+            compiled_elsewhere=cached,
+        )
     return 0
 
 
-def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
+def _command_and_processes(args, cfg, directory, resume, interrupts, cached) -> int:
     coordinated = bool(args.coordinator) or args.num_processes is not None
     processes = layout.choose(args.local_processes, coordinated)
     local = None
@@ -237,9 +245,12 @@ def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
         processes = max(min(processes, left), 1)
     if processes > 1:
         store.clear_claims(directory)
-        local = layout.LocalProcesses(lambda i: worker_argv(directory, i), processes)
+        # With a compilation cache, this process compiles on every core for all of them.
+        local = layout.LocalProcesses(
+            lambda i: worker_argv(directory, i), processes, pin_later=cached
+        )
     try:
-        status = _command(args, cfg, directory, resume, interrupts.check, local, processes)
+        status = _command(args, cfg, directory, resume, interrupts.check, local, processes, cached)
     except BaseException:
         if local is not None:
             local.stop()
@@ -252,7 +263,7 @@ def _command_and_processes(args, cfg, directory, resume, interrupts) -> int:
     return status
 
 
-def _command(args, cfg, directory, resume, check_interrupt, local, processes) -> int:
+def _command(args, cfg, directory, resume, check_interrupt, local, processes, cached) -> int:
     if args.coordinator or args.num_processes:
         import jax
 
@@ -281,6 +292,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes) ->
         processes=processes,
         release=None if local is None else local.release,
         plots_elsewhere=local is not None,
+        compile_for_others=local is not None and cached,
     )
     import jax
 

@@ -177,7 +177,7 @@ class Engine:
         self.loop = loop.with_estimators(self.compensators).with_config(noise_stream=noise_stream)
         self.dist = dist
         self.seed = seed
-        self._compiled = None
+        self._compiled = self._lowered = None
         kinds = envelope_kinds(self.compensators)
         self.envelope_kinds = kinds if envelope_runs > 0 else ()
         self.envelope_runs = envelope_runs if self.envelope_kinds else 0
@@ -208,11 +208,18 @@ class Engine:
             idx = jax.make_array_from_callback(indices.shape, self.sharded, lambda s: indices[s])
         return jax.random.key(self.seed), idx
 
+    def lower(self) -> None:
+        """Trace and lower the chunk function (once), not compiling it yet: a process that
+        will load the compiled program from the persistent compilation cache once another
+        process has written it does this meanwhile."""
+        if self._compiled is None and self._lowered is None:
+            self._lowered = self._fn.lower(*self._inputs(0))
+
     def compile(self) -> None:
         """Compile the chunk function (once; every chunk has the same shape)."""
         if self._compiled is None:
-            key, idx = self._inputs(0)
-            self._compiled = self._fn.lower(key, idx).compile()
+            self.lower()
+            self._compiled, self._lowered = self._lowered.compile(), None
 
     def run_chunk(self, start: int, stop: int) -> ChunkResult:
         """Runs ``start .. stop - 1`` (``stop - start <= chunk_size``), gathered to NumPy."""

@@ -15,6 +15,7 @@ from jaxftc import estimators
 from jaxftc.layout import (
     layout_text,
     loops_text,
+    pin_every_thread,
     single_kernel_loops_in_effect,
     wide_vectors_in_effect,
 )
@@ -82,6 +83,7 @@ def run(
     processes: int = 1,
     release: Callable[[], None] | None = None,
     plots_elsewhere: bool = False,
+    compile_for_others: bool = False,
 ) -> dict[str, Any]:
     """Compute (or complete) a Monte Carlo in ``directory``.
 
@@ -111,6 +113,13 @@ def run(
             statistics run on two cores, not in two threads of one process. This process then
             waits for that record (:func:`store.plots_record`) or for the others to exit, and
             draws any figure none recorded (that process stopped or failed first).
+        compile_for_others: the others wait for this process to compile the chunk program,
+            and load it from the persistent compilation cache (:func:`work` with
+            ``compiled_elsewhere``): this process compiles it on every core (it was started
+            with :func:`jaxftc.layout.pin_first` ``now=False``), then pins itself
+            (:func:`jaxftc.layout.pin_every_thread`) and marks it
+            (:func:`store.mark_compiled`). One compile on two cores instead of one on each:
+            every process starts its first chunk sooner.
 
     Returns:
         The summary (also in ``summary.json``), or ``{"complete": False, ...}`` when stopped
@@ -143,7 +152,11 @@ def run(
             flush=True,
         )
     t0 = time.perf_counter()
-    engine.compile() if missing else None
+    if missing:
+        engine.compile()
+    if missing and compile_for_others:
+        pin_every_thread()  # compiled on every core; computes on one
+        store.mark_compiled(directory)
     compile_s = time.perf_counter() - t0
     check()
     done_before = sum(r.index.size for r in results.values())
@@ -206,6 +219,8 @@ def run(
     finally:
         if bar is not None:
             bar.close()
+        if compile_for_others:  # every chunk is done, or none will be here (interrupted)
+            store.compiled_mark(directory).unlink(missing_ok=True)
     compute_s = time.perf_counter() - t1
     new_runs = done_runs() - done_before
     if len(results) < n_chunks:
@@ -278,6 +293,8 @@ def run(
                 resumed_chunks=n_chunks - len(missing),
                 chunks_computed_here=computed,
                 compile_s=compile_s,
+                # The others loaded the chunk program this process compiled (on every core).
+                compiled_for_others=bool(missing) and compile_for_others,
                 compute_s=compute_s,
                 wall_s=time.perf_counter() - t_start,
                 after_chunks_s=time.perf_counter() - t_tail,
@@ -401,6 +418,7 @@ def work(
     check_interrupt: Callable[[], None] | None = None,
     plots: bool = False,
     process: int | None = None,
+    compiled_elsewhere: bool = False,
 ) -> int:
     """Compute chunks of the Monte Carlo in ``directory`` that no other process has claimed,
     until none is left (one of the processes :func:`run` shares the chunks with).
@@ -412,6 +430,9 @@ def work(
             drawn or recorded where a chunk on disk is not this configuration's (the first
             process then draws every figure).
         process: this process's number among those sharing the chunks (in the record).
+        compiled_elsewhere: the first process compiles the chunk program (:func:`run` with
+            ``compile_for_others``): trace and lower it meanwhile, wait for its mark
+            (:func:`store.compiled_mark`), then load it from the persistent compilation cache.
 
     Returns:
         How many chunks this process computed.
@@ -421,6 +442,14 @@ def work(
     engine = _engine(cfg)
     computed = 0
     bounds = chunk_bounds(cfg.runs, engine.chunk_size)
+    if compiled_elsewhere and store.chunks_left(directory, len(bounds)):
+        engine.lower()
+        # (the mark is gone again once every chunk is done)
+        while not store.compiled_mark(directory).exists() and store.chunks_left(
+            directory, len(bounds)
+        ):
+            check()  # stops here once the first process is gone (it failed, or a Ctrl-C)
+            time.sleep(0.01)
     for k, (start, stop) in enumerate(bounds):
         if store.claim_chunk(directory, k):
             store.save_chunk(directory, k, engine.run_chunk(start, stop))

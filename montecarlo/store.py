@@ -6,6 +6,8 @@ Layout of ``DIR``::
     chunks/c000012.npz   runs [12 C, 13 C) of chunk size C: indices, draws, metrics, statuses
                          (and the envelope's recorded runs among them)
     chunks/c000012.claim while a process computes chunk 12 (processes share the chunks)
+    chunks/compiled      once the first process has compiled the chunk program (the others
+                         then load it from the persistent compilation cache)
     runs.csv, summary.json, run.json, *.png   written when every chunk is there
 
 A directory is *ours* when it is empty or holds a ``config.toml`` equal to the requested
@@ -77,12 +79,27 @@ def claim_chunk(directory: Path, k: int) -> bool:
 
 
 def clear_claims(directory: Path) -> None:
-    """Remove every claim (those an interrupted run left) and the record of plots another
-    process wrote (:func:`plots_record`): before the processes start."""
+    """Remove every claim (those an interrupted run left), the record of plots another
+    process wrote (:func:`plots_record`) and the mark of the compiled program
+    (:func:`compiled_mark`): before the processes start."""
     for pattern in ("c*.claim", "plot-*.claim"):
         for path in (Path(directory) / "chunks").glob(pattern):
             path.unlink(missing_ok=True)
     plots_record(directory).unlink(missing_ok=True)
+    compiled_mark(directory).unlink(missing_ok=True)
+
+
+def compiled_mark(directory: Path) -> Path:
+    """The file the first process writes once it has compiled the chunk program (and written
+    it to the persistent compilation cache): the others wait for it, then load the program."""
+    return Path(directory) / "chunks" / "compiled"
+
+
+def mark_compiled(directory: Path) -> None:
+    """Write :func:`compiled_mark`."""
+    path = compiled_mark(directory)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.touch()
 
 
 def claim_figure(directory: Path, name: str) -> bool:

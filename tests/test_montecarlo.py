@@ -162,6 +162,69 @@ def test_figures_shared_with_another_process_are_each_drawn_once(reference_dir, 
     assert json.loads((reference_dir / "run.json").read_text())["plots"] == names
 
 
+def test_a_process_loads_the_program_the_first_one_compiled(reference_dir, tmp_path, monkeypatch):
+    """The default layout's compile: a process other than the first traces and lowers the chunk
+    program, waits for the first process's mark, only then compiles (from the persistent
+    cache, in the command), and computes the same chunks as one process; stopped while it
+    waits (the first process is gone), it has claimed nothing; once every chunk is done while
+    it waits, it stops waiting and compiles nothing."""
+    out = tmp_path / "other"
+    shutil.copytree(reference_dir, out)
+    for path in (out / "chunks").glob("c*.npz"):
+        path.unlink()
+    mark = store.compiled_mark(out)
+    events, where = [], {"mark": mark}
+    for name in ("lower", "compile"):
+        original = getattr(Engine, name)
+
+        def logged(self, original=original, name=name):
+            events.append((name, where["mark"].exists()))
+            return original(self)
+
+        monkeypatch.setattr(Engine, name, logged)
+    waited = []
+
+    def check():
+        waited.append(mark.exists())
+        if len(waited) == 3:
+            store.mark_compiled(out)  # the first process has compiled it
+
+    assert runner.work(_cfg(chunk=2), out, check_interrupt=check, compiled_elsewhere=True) == 3
+    assert events[:2] == [("lower", False), ("compile", True)] and waited[:3] == [False] * 3
+    for k in range(3):
+        with (
+            np.load(store.chunk_path(out, k)) as got,
+            np.load(store.chunk_path(reference_dir, k)) as want,
+        ):
+            assert got.files == want.files
+            for name in want.files:  # the reference's chunks: in-process and another process
+                np.testing.assert_allclose(got[name], want[name], rtol=1e-12, err_msg=name)
+
+    def gone():
+        raise KeyboardInterrupt
+
+    again = tmp_path / "gone"
+    store.claim(again, _cfg(chunk=2), resume=False)
+    where["mark"], before = store.compiled_mark(again), len(events)
+    with pytest.raises(KeyboardInterrupt):
+        runner.work(_cfg(chunk=2), again, check_interrupt=gone, compiled_elsewhere=True)
+    assert not list(again.glob("chunks/*.claim")) and not list(again.glob("chunks/*.npz"))
+    assert events[before:] == [("lower", False)]  # not compiled
+
+    # Every chunk done meanwhile (the first process then removes its mark): on to the plots.
+    done, calls = tmp_path / "done", []
+    store.claim(done, _cfg(chunk=2), resume=False)
+    where["mark"], before = store.compiled_mark(done), len(events)
+
+    def finished():
+        calls.append(1)
+        if len(calls) == 3:
+            shutil.copytree(reference_dir / "chunks", done / "chunks", dirs_exist_ok=True)
+
+    assert runner.work(_cfg(chunk=2), done, check_interrupt=finished, compiled_elsewhere=True) == 0
+    assert events[before:] == [("lower", False)] and len(calls) == 3
+
+
 @pytest.mark.slow
 def test_four_devices_give_the_same_runs(reference_dir, tmp_path):
     out = tmp_path / "four"

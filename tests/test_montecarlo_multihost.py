@@ -15,6 +15,7 @@ import pytest
 
 from jaxftc import layout
 from jaxftc.layout import SINGLE_KERNEL_LOOPS, WIDE_VECTORS
+from montecarlo import store
 
 ARGS = [
     "-m",
@@ -73,10 +74,10 @@ def _env():
     return {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
 
 
-def _run(argv, out):
+def _run(argv, out, **env):
     done = subprocess.run(
         [sys.executable, *ARGS, *argv, "--out", str(out)],
-        env=_env(),
+        env=_env() | env,
         capture_output=True,
         text=True,
         timeout=300,
@@ -95,6 +96,7 @@ def _single(dtype, tmp_path_factory):
         _run(["--dtype", dtype, "--local-processes", "1"], out)
         run = json.loads((out / "run.json").read_text())
         assert run["processes"] == 1 and run["layout"] == "1 process, 1 XLA device"
+        assert run["compiled_for_others"] is False
         # The command compiles its loops as single kernels, and says so.
         assert run["single_kernel_loops"] is True
         assert SINGLE_KERNEL_LOOPS in run["machine"]["xla_flags"].split()
@@ -120,12 +122,15 @@ def single_rows(tmp_path_factory):
 def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
     dtype, one = single
     out = tmp_path / "default"
-    _run(["--dtype", dtype], out)  # no layout option: one pinned process per core
+    # no layout option: one pinned process per core
+    _run(["--dtype", dtype], out, JAXFTC_COMPILATION_CACHE=str(tmp_path / "cache"))
     run = json.loads((out / "run.json").read_text())
     cores = len(os.sched_getaffinity(0))
     assert run["processes"] == 2 == min(cores, 2)  # 2 chunks: no more processes than that
     assert run["layout"] == "2 processes pinned to one core each, 1 XLA device each"
     assert run["chunks_computed_here"] <= 2
+    # The first process compiled the chunk program, the other loaded it; its mark is gone.
+    assert run["compiled_for_others"] is True and not store.compiled_mark(out).exists()
     # The two processes shared the figures: each drawn by one of them, listed as one process
     # lists them, no claim left behind.
     single_run = json.loads((one / "run.json").read_text())
@@ -140,6 +145,33 @@ def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
     assert got.keys() == want.keys() and got
     for name in want:
         np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+_PINNED_LATER = """
+import os, jax
+from jaxftc import layout
+layout.pin_first(now=False)
+jax.numpy.ones(3).block_until_ready()  # JAX starts its backend and thread pools
+cpus = layout.usable_cpus()
+def affinities():
+    return {tuple(sorted(os.sched_getaffinity(int(t)))) for t in os.listdir("/proc/self/task")}
+before = affinities()
+layout.pin_every_thread()
+print(len(jax.devices()), before == {tuple(cpus)}, affinities() == {(cpus[0],)},
+      len(os.listdir("/proc/self/task")))
+"""
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs 2 cores to show")
+def test_a_first_process_pinned_later_starts_on_every_core_then_pins_every_thread():
+    """The first process of the default layout compiles on every core (JAX's thread pools
+    started unpinned, one XLA device), then pins all its threads, XLA's among them, to one."""
+    done = subprocess.run(
+        [sys.executable, "-c", _PINNED_LATER], env=_env(), capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    devices, unpinned, pinned, threads = done.stdout.split()
+    assert (devices, unpinned, pinned) == ("1", "True", "True") and int(threads) > 2
 
 
 def test_the_users_backend_options_are_left_alone_and_float64_agrees(tmp_path, single_rows):
