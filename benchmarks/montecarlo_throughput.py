@@ -227,6 +227,7 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
                     devices=len(run["devices"]),
                     chunk_size=run["chunk_size"],
                     compile_s=run["compile_s"],
+                    compiled_for_others=run.get("compiled_for_others", False),
                     compute_s=run["compute_s"],
                     after_chunks_s=run["after_chunks_s"],
                     after_chunks=run.get("after_chunks"),
@@ -254,8 +255,10 @@ def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
         "but the output directory), once per layout with an empty compilation cache (a first "
         "run), then the default again with the cache it left (a repeated run). Parts from "
         "`run.json`: before = start-up, imports and validation before the run begins; "
-        "compile = the chunk program; compute = the chunks; tail = statistics, runs.csv, "
-        "summary.json and the plots after the last chunk.",
+        "compile = the chunk program (in the default layout compiled once, by the first "
+        "process on every core, and loaded by the other from the compilation cache: "
+        "`run.json` `compiled_for_others`); compute = the chunks; tail = statistics, "
+        "runs.csv, summary.json and the plots after the last chunk.",
         "",
     ]
     if goal:
@@ -276,9 +279,10 @@ def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
     ]
     for r in rows:
         setup = r["wall_s_in_run"] - r["compute_s"] - r["after_chunks_s"]
+        once = ", for both processes" if r.get("compiled_for_others") else ""
         lines.append(
             f"| {r['layout']} | {r['run_layout']} | **{r['command_s']:.1f}** | "
-            f"{r['before_s']:.1f} | {setup:.1f} (compile {r['compile_s']:.1f}) | "
+            f"{r['before_s']:.1f} | {setup:.1f} (compile {r['compile_s']:.1f}{once}) | "
             f"{r['compute_s']:.1f} | {r['after_chunks_s']:.2f} | {r['steps_per_s']:.3g} | "
             f"{r['median_rel_diff_tracking_rmse']:.1e} / {r['max_rel_diff_tracking_rmse']:.1e} | "
             f"{r['runs_rel_diff_above_1e3']} of {r['runs']} |"
