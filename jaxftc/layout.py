@@ -251,9 +251,10 @@ def pin_first(now: bool = True) -> None:
     Args:
         now: pin now; ``False``: later, by :func:`pin_every_thread`. JAX's thread pools then
             start sized for every core, and XLA compiles on all of them: the first process
-            compiles the program that all load (``jaxftc montecarlo``) in 3.9 s instead of
-            6.3 s pinned (5.1 s pinned, then unpinned for the compile: XLA sized its compile
-            pool by the one core). The pinned process computes as fast either way.
+            compiles the program that all load (``jaxftc montecarlo``'s chunk) in 3.9 s
+            instead of 6.3 s pinned, or 5.1 s pinned at the start and unpinned for the
+            compile (XLA had sized its compile pool by the one core); one measurement each
+            on the 2-core development VM. Pinned afterwards, it computes as fast.
     """
     global _BEFORE_PIN
     cpus = usable_cpus()

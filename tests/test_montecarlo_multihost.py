@@ -70,14 +70,23 @@ def _envelope(out):
     return {k: np.concatenate(v) for k, v in found.items()}
 
 
+_CACHE = {}  # one compilation cache for this module's commands
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _compilation_cache(tmp_path_factory):
+    _CACHE["dir"] = str(tmp_path_factory.mktemp("xla-cache"))
+
+
 def _env():
-    return {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    return env | {"JAXFTC_COMPILATION_CACHE": _CACHE["dir"]}
 
 
-def _run(argv, out, **env):
+def _run(argv, out):
     done = subprocess.run(
         [sys.executable, *ARGS, *argv, "--out", str(out)],
-        env=_env() | env,
+        env=_env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -122,8 +131,7 @@ def single_rows(tmp_path_factory):
 def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
     dtype, one = single
     out = tmp_path / "default"
-    # no layout option: one pinned process per core
-    _run(["--dtype", dtype], out, JAXFTC_COMPILATION_CACHE=str(tmp_path / "cache"))
+    _run(["--dtype", dtype], out)  # no layout option: one pinned process per core
     run = json.loads((out / "run.json").read_text())
     cores = len(os.sched_getaffinity(0))
     assert run["processes"] == 2 == min(cores, 2)  # 2 chunks: no more processes than that
