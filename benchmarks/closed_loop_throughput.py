@@ -10,8 +10,9 @@ filter, compensation, one RK4 step of the plant with the input and pivot torque 
 - jaxftc: ``jax.vmap(jaxftc.rollout_metrics, in_axes=(None, 0))(loop, keys)``, compiled once
   per shape; on one XLA CPU device, and with the keys sharded over all devices
   (``NamedSharding`` over a 1-D mesh). It draws its own noise inside: ``--noise-stream``
-  (``LoopConfig.noise_stream``, default ``per_step``: threefry; ``counter``: the cheaper
-  counter-based stream of ``jaxftc.noise``).
+  (``LoopConfig.noise_stream``, default ``counter``: the cheaper counter-based stream of
+  ``jaxftc.noise``, the one the Monte Carlo draws from; ``per_step``: threefry, bit-identical
+  to ``jax.random.normal``).
 - NumPy: ``baselines.numpy_closed_loop``, the loop from docs/model.md vectorised over the batch, one
   Python iteration per sample, drawing its noise with NumPy's PCG64 (the same count of normals).
   It does less than the rollout (only the NLGA compensator, no divergence checks): the
@@ -348,8 +349,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--noise-stream",
         choices=("per_step", "counter", "block"),
-        default="per_step",
-        help="LoopConfig.noise_stream of the timed jaxftc rollouts (default per_step)",
+        default="counter",
+        help="LoopConfig.noise_stream of the timed jaxftc rollouts (default counter: the Monte "
+        "Carlo's stream)",
     )
     args = p.parse_args(argv)
     if args.worker:
