@@ -156,9 +156,8 @@ def run(
         engine.compile()
     if missing and compile_for_others:
         pin_every_thread()  # compiled on every core; computes on one
-        store.mark_compiled(directory)
+        store.mark_compiled(directory)  # removed when the chunk loop ends (below)
     compile_s = time.perf_counter() - t0
-    check()
     done_before = sum(r.index.size for r in results.values())
     bar = None
     if progress and main:
@@ -185,6 +184,7 @@ def run(
     t1 = time.perf_counter()
     computed = 0
     try:
+        check()
         for k in missing:
             if max_chunks is not None and computed >= max_chunks:
                 break

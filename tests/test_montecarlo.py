@@ -225,6 +225,25 @@ def test_a_process_loads_the_program_the_first_one_compiled(reference_dir, tmp_p
     assert events[before:] == [("lower", False)] and len(calls) == 3
 
 
+def test_the_first_process_marks_its_compile_and_removes_the_mark_when_stopped(tmp_path):
+    """The default layout's first process: once compiled, the mark is there for the others to
+    load the program; stopped at its first check (a Ctrl-C during the compile), it leaves no
+    mark and no chunk behind."""
+    out, seen = tmp_path / "first", []
+
+    def stop():  # a Ctrl-C that came during the compile: seen at the first check after it
+        seen.append(store.compiled_mark(out).exists())
+        if seen[-1]:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(
+            _cfg(chunk=2), out, progress=False, check_interrupt=stop, compile_for_others=True
+        )
+    assert seen[-1] and not any(seen[:-1])  # marked once compiled
+    assert not store.compiled_mark(out).exists() and not list(out.glob("chunks/*"))
+
+
 @pytest.mark.slow
 def test_four_devices_give_the_same_runs(reference_dir, tmp_path):
     out = tmp_path / "four"
