@@ -227,7 +227,7 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
                     devices=len(run["devices"]),
                     chunk_size=run["chunk_size"],
                     compile_s=run["compile_s"],
-                    compiled_for_others=run.get("compiled_for_others", False),
+                    compiled_for_others=run["compiled_for_others"],
                     compute_s=run["compute_s"],
                     after_chunks_s=run["after_chunks_s"],
                     after_chunks=run.get("after_chunks"),
@@ -279,7 +279,7 @@ def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
     ]
     for r in rows:
         setup = r["wall_s_in_run"] - r["compute_s"] - r["after_chunks_s"]
-        once = ", for both processes" if r.get("compiled_for_others") else ""
+        once = ", for both processes" if r["compiled_for_others"] else ""
         lines.append(
             f"| {r['layout']} | {r['run_layout']} | **{r['command_s']:.1f}** | "
             f"{r['before_s']:.1f} | {setup:.1f} (compile {r['compile_s']:.1f}{once}) | "

@@ -320,6 +320,7 @@ class LocalProcesses:
     ):
         import tempfile
 
+        self.pin_later = pin_later
         self.usable = usable_cpus()
         self.cpus = self.usable[:processes]
         env = dict(os.environ)

@@ -7,7 +7,9 @@ files in ``DIR/chunks`` and saves each when done; this one then writes the CSV a
 statistics while the second draws figures from the chunks on disk (each figure claimed by one
 of the two, so the plots run beside the statistics on two cores). A run's
 results depend on its index only (``montecarlo.engine``), and every process runs the same
-one-device program, so the layout does not change them (bit for bit). It is the fastest way to
+one-device program, so the layout does not change them (bit for bit). With the compilation
+cache on, that program is compiled once, by this process on every core, and the others load it
+from the cache. It is the fastest way to
 use several cores: XLA:CPU spreads the small kernels of one rollout step over its thread pool
 when it may use several cores, and the hand-offs cost more than they save
 (``benchmarks/montecarlo_throughput.py`` measures each layout). ``--local-processes 1`` runs in
@@ -250,7 +252,7 @@ def _command_and_processes(args, cfg, directory, resume, interrupts, cached) -> 
             lambda i: worker_argv(directory, i), processes, pin_later=cached
         )
     try:
-        status = _command(args, cfg, directory, resume, interrupts.check, local, processes, cached)
+        status = _command(args, cfg, directory, resume, interrupts.check, local, processes)
     except BaseException:
         if local is not None:
             local.stop()
@@ -263,7 +265,7 @@ def _command_and_processes(args, cfg, directory, resume, interrupts, cached) -> 
     return status
 
 
-def _command(args, cfg, directory, resume, check_interrupt, local, processes, cached) -> int:
+def _command(args, cfg, directory, resume, check_interrupt, local, processes) -> int:
     if args.coordinator or args.num_processes:
         import jax
 
@@ -292,7 +294,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes, ca
         processes=processes,
         release=None if local is None else local.release,
         plots_elsewhere=local is not None,
-        compile_for_others=local is not None and cached,
+        compile_for_others=local is not None and local.pin_later,
     )
     import jax
 

@@ -330,9 +330,10 @@ def _shared_figures(directory, cfg, result, env, tail, others, release, check) -
     check()
     # Until the figures drawn elsewhere are recorded (not the process's exit, which takes a
     # further ~0.3 s: it overlaps the rest here) or no other process is left.
-    while others is not None and others() and not store.plots_record(directory).exists():
-        check()
-        time.sleep(0.02)
+    _wait_while(
+        lambda: others is not None and others() and not store.plots_record(directory).exists(),
+        check,
+    )
     if release is not None:  # kept to its core until now: the plots had the other one
         release()
     recorded = _read_plots_record(directory)
@@ -445,11 +446,14 @@ def work(
     if compiled_elsewhere and store.chunks_left(directory, len(bounds)):
         engine.lower()
         # (the mark is gone again once every chunk is done)
-        while not store.compiled_mark(directory).exists() and store.chunks_left(
-            directory, len(bounds)
-        ):
-            check()  # stops here once the first process is gone (it failed, or a Ctrl-C)
-            time.sleep(0.01)
+        _wait_while(
+            lambda: (
+                not store.compiled_mark(directory).exists()
+                and store.chunks_left(directory, len(bounds))
+            ),
+            check,
+            0.01,
+        )
     for k, (start, stop) in enumerate(bounds):
         if store.claim_chunk(directory, k):
             store.save_chunk(directory, k, engine.run_chunk(start, stop))
@@ -458,9 +462,7 @@ def work(
                 _preload_tail(statistics=False)
             check()
     if plots:
-        while store.chunks_left(directory, len(bounds)):
-            check()  # stops here once the first process is gone (a Ctrl-C reached it)
-            time.sleep(0.02)
+        _wait_while(lambda: store.chunks_left(directory, len(bounds)), check)
         t = time.perf_counter()
         parts = [store.load_chunk(directory, k, *b) for k, b in enumerate(bounds)]
         if all(part is not None for part in parts):
@@ -476,6 +478,14 @@ def work(
             write_json(store.plots_record(directory), record)
         check()
     return computed
+
+
+def _wait_while(busy: Callable[[], bool], check: Callable[[], None], period: float = 0.02) -> None:
+    """Poll ``busy()`` every ``period`` seconds until it is false, calling ``check`` before each
+    sleep (it raises to stop: an interrupt, or the first process gone)."""
+    while busy():
+        check()
+        time.sleep(period)
 
 
 def _read_plots_record(directory: Path) -> dict | None:
