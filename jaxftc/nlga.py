@@ -14,6 +14,7 @@ differentiation (``jax.jvp``) and checks both conditions on sample states.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -58,17 +59,28 @@ class DecoupledOutput:
 
     system: InputAffineSystem
     output: ScalarMap
+    closed_form: Callable[[Array, Array, Any], tuple[Array, Array]] | None = None
+    """``(x, u, params) -> (M1, M2)`` equal to the Lie derivatives (a plant's
+    ``output_rates``), used instead of autodiff when given; :func:`design` checks it."""
 
     def m1(self, x: Array, params: Any) -> Array:
         """``M1(x) = L_l xbar`` (paper Eq. 14)."""
+        if self.closed_form is not None:
+            return self.closed_form(x, jnp.zeros_like(x[0]), params)[0]
         return lie_derivative(self.output, self.system.fault_field, x, params)
 
     def m2(self, x: Array, u: Array, params: Any) -> Array:
         """``M2(x, u) = L_n xbar + (L_g xbar) u`` (paper Eq. 15)."""
+        if self.closed_form is not None:
+            return self.closed_form(x, u, params)[1]
         return (
             lie_derivative(self.output, self.system.drift, x, params)
             + lie_derivative(self.output, self.system.input_field, x, params) * u
         )
+
+    def autodiff(self) -> DecoupledOutput:
+        """This design with ``M1``, ``M2`` derived by autodiff (any closed form dropped)."""
+        return dataclasses.replace(self, closed_form=None)
 
     def disturbance_gain(self, x: Array, params: Any) -> Array:
         """``L_{p_d} xbar``: zero for a decoupled design."""
@@ -82,6 +94,8 @@ def design(
     sample_states: Array,
     rtol: float = 1e-6,
     state_names: tuple[str, ...] | None = None,
+    closed_form: Callable[[Array, Array, Any], tuple[Array, Array]] | None = None,
+    check_closed_form: bool = True,
 ) -> DecoupledOutput:
     """Derive ``M1``, ``M2`` for ``output`` and check decoupling and detectability.
 
@@ -93,6 +107,13 @@ def design(
         rtol: a condition holds when ``|L_{p_d} xbar| <= rtol * |dxbar/dx| |p_d|`` (decoupling)
             and ``|L_l xbar| > rtol * |dxbar/dx| |l|`` (detectability) at every sample.
         state_names: names of the state variables, for the error message.
+        closed_form: ``(x, u, params) -> (M1, M2)`` to use instead of autodiff (a plant's
+            ``output_rates``); checked against the autodiff ``M1``, ``M2`` at every sample
+            state with ``u = 1`` (``M1`` does not depend on ``u``), to ``rtol`` times
+            ``|dxbar/dx| |l|`` and ``|dxbar/dx| |n + g|``.
+        check_closed_form: ``False`` skips that check (it doubles the check's compile time,
+            about 0.3 s: :func:`plant_design` skips it for jaxftc's own plants, whose closed
+            forms its tests check).
 
     Returns:
         The design, with ``m1``/``m2`` ready for use inside ``jit``/``vmap``/``grad``.
@@ -100,7 +121,8 @@ def design(
     Raises:
         DesignError: naming the first sample state where a condition fails.
     """
-    out = DecoupledOutput(system, output)
+    out = DecoupledOutput(system, output, closed_form)
+    derived = out.autodiff()
     xs = jnp.asarray(sample_states)
 
     # One compiled program (eagerly, every primitive compiles on its own: seconds).
@@ -110,16 +132,24 @@ def design(
         pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
         lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
         gain_d = jax.vmap(lambda x: out.disturbance_gain(x, params))(xs)
-        gain_f = jax.vmap(lambda x: out.m1(x, params))(xs)
+        gain_f = jax.vmap(lambda x: derived.m1(x, params))(xs)
         norm = jnp.linalg.norm(grad, axis=-1)
-        return (
+        checks = (
             gain_d,
             gain_f,
             norm * jnp.linalg.norm(pd, axis=-1),
             norm * jnp.linalg.norm(lf, axis=-1),
         )
+        if closed_form is None or not check_closed_form:
+            return checks
+        # At u = 1: M2 = L_n xbar + L_g xbar = (dxbar/dx) (n + g).
+        field = jax.vmap(lambda x: system.drift(x, params) + system.input_field(x, params))(xs)
+        one = jnp.ones(xs.shape[:1], xs.dtype)
+        closed = jax.vmap(lambda x, u: jnp.stack(closed_form(x, u, params)))(xs, one)
+        m2 = jnp.sum(grad * field, axis=-1)
+        return checks + ((closed, m2, norm * jnp.linalg.norm(field, axis=-1)),)
 
-    gain_d, gain_f, scale_d, scale_f = (np.asarray(v) for v in conditions(xs, params))
+    gain_d, gain_f, scale_d, scale_f, *rates = jax.tree.map(np.asarray, conditions(xs, params))
     names = state_names or tuple(f"x{j + 1}" for j in range(xs.shape[-1]))
 
     def where(i):
@@ -140,6 +170,19 @@ def design(
             f"fault is not detectable in the output: L_l xbar = {gain_f[i]:.3g} "
             f"at {where(i)} (needs L_l xbar != 0)"
         )
+    for closed, m2, scale_m2 in rates:
+        for name, value, exact, scale in (
+            ("M1", closed[:, 0], gain_f, scale_f),
+            ("M2", closed[:, 1], m2, scale_m2),
+        ):
+            bad = np.flatnonzero(~(np.abs(value - exact) <= rtol * scale + 1e-300))
+            if bad.size:
+                i = int(bad[0])
+                raise DesignError(
+                    f"output_rates: closed-form {name} = {value[i]:.6g} but the Lie derivative "
+                    f"is {exact[i]:.6g} at {where(i)}, u = 1 (allowed: |difference| <= "
+                    f"{rtol:g} x scale)"
+                )
     return out
 
 
@@ -172,6 +215,9 @@ def plant_design(plant, params: Any, sample_states: Array | None = None) -> Deco
     """
     if sample_states is None:
         sample_states = plant.sample_states()
+    # jaxftc's own plants' closed forms are checked by its tests (tests/test_nlga.py); any
+    # other plant's, a subclass of one of them too (its fields may differ), at every design.
+    own = type(plant).__module__.startswith(__package__ + ".plants.")
     dtype = jnp.asarray(params[0]).dtype
     return design(
         system(plant),
@@ -180,4 +226,6 @@ def plant_design(plant, params: Any, sample_states: Array | None = None) -> Deco
         jnp.asarray(sample_states, dtype),
         rtol=float(jnp.finfo(dtype).eps) * 64,
         state_names=plant.state_names,
+        closed_form=plant.output_rates,
+        check_closed_form=not own,
     )

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxftc import nlga
+from jaxftc import nlga, plants
 from jaxftc.plants import CartPole
 from jaxftc.plants import cart_pole as plant
 
@@ -16,9 +16,68 @@ def states(n=50, seed=0):
     return jnp.asarray(rng.uniform(-1, 1, (n, 4)) * np.array([1.0, 2.0, 1.4, 5.0]))
 
 
-@pytest.fixture(scope="module")
-def design():
-    return nlga.plant_design(CartPole(), P)
+@pytest.fixture(scope="module", params=["closed_form", "autodiff"])
+def design(request):
+    """The plant's design both ways: with the cart-pole's closed-form ``output_rates`` (what
+    the rollout uses) and with ``M1``, ``M2`` derived by autodiff (any plant without one)."""
+    d = nlga.plant_design(CartPole(), P)
+    assert d.closed_form is not None
+    return d if request.param == "closed_form" else d.autodiff()
+
+
+OWN = [
+    name
+    for name in plants.names()
+    if type(plants.get(name)).__module__.startswith("jaxftc.plants.")
+    and plants.get(name).output_rates is not None
+]
+
+
+def test_the_cart_pole_has_a_closed_form():
+    assert "cart_pole" in OWN
+
+
+@pytest.mark.parametrize("name", OWN)
+def test_every_own_plants_closed_form_passes_the_designs_check(name):
+    """plant_design skips the check for jaxftc's own plants: it is run here instead."""
+    plant = plants.get(name)
+    params = plant.params({q.name: q.default for q in plant.parameters}, jnp.float64)
+    nlga.design(
+        nlga.system(plant),
+        plant.decoupled_output,
+        params,
+        jnp.asarray(plant.sample_states()),
+        rtol=64 * float(jnp.finfo(jnp.float64).eps),
+        closed_form=plant.output_rates,
+    )
+
+
+def test_closed_form_rates_equal_the_autodiff_lie_derivatives():
+    d = nlga.plant_design(CartPole(), P)
+    rng = np.random.default_rng(4)
+    for x in states(200, seed=4):
+        u = rng.normal(scale=20.0)
+        np.testing.assert_allclose(d.m1(x, P), d.autodiff().m1(x, P), rtol=1e-13)
+        np.testing.assert_allclose(d.m2(x, u, P), d.autodiff().m2(x, u, P), rtol=1e-13, atol=1e-12)
+
+
+def test_a_wrong_closed_form_is_refused():
+    """A plant whose ``output_rates`` misses a term is refused at the design, naming it."""
+
+    class Wrong(CartPole):
+        def output_rates(self, x, u, p):
+            return jnp.full_like(u, 1.0 / (p.cart_mass + p.pole_mass)), u / p.cart_mass
+
+    assert Wrong.__module__ == __name__  # not one of jaxftc's own: checked at every design
+    with pytest.raises(nlga.DesignError, match=r"output_rates: closed-form M2 = .* u = 1"):
+        nlga.plant_design(Wrong(), P)
+
+    class WrongM1(CartPole):
+        def output_rates(self, x, u, p):
+            return jnp.full_like(u, 1.0 / p.cart_mass), u / (p.cart_mass + p.pole_mass)
+
+    with pytest.raises(nlga.DesignError, match=r"closed-form M1"):
+        nlga.plant_design(WrongM1(), P)
 
 
 def test_output_is_decoupled_from_the_pivot_torque(design):

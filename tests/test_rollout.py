@@ -142,6 +142,23 @@ def test_compensators_batched_together_share_one_noise_draw(short_loop, stream):
     assert len(carries) - noise > 20  # states, filter, metrics: batched over the three
 
 
+class _AutodiffCartPole(CartPole):
+    output_rates = None  # M1, M2 by autodiff of the decoupled output, as for any plant
+
+
+def test_the_closed_form_rates_change_no_number(short_loop):
+    """The cart-pole's closed-form ``M1 = 1/(M+m)``, ``M2 = u/(M+m)`` in the rollout give the
+    trajectory and metrics of the generic autodiff Lie derivatives, up to float64 rounding."""
+    run = jax.jit(jaxftc.rollout)
+    key = jax.random.key(6)
+    closed = run(short_loop, key)
+    derived = run(short_loop.with_config(plant=_AutodiffCartPole()), key)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12), closed, derived
+    )
+    assert float(jnp.max(jnp.abs(closed[0].friction_estimate))) > 0.1  # the filter ran
+
+
 @pytest.mark.parametrize("smoothing", [0.0, 1e-3])
 def test_static_smoothing_choice_changes_no_number(smoothing):
     """build fixes sign/tanh statically (``smooth_friction``); deciding by the traced

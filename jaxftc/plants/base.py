@@ -117,6 +117,15 @@ class Plant(abc.ABC):
     def decoupled_output(self, x, p) -> Array:
         """The candidate output ``xbar(x)`` with ``L_{p_d} xbar = 0`` (paper Eq. 13)."""
 
+    output_rates: ClassVar[Any] = None
+    """Optional closed form of the decoupled output's ``(M1, M2)``: a method
+    ``output_rates(x, u, p) -> (M1(x), M2(x, u))`` (paper Eq. 14-15), or ``None`` (default):
+    the rollout then derives them by forward-mode autodiff of :meth:`decoupled_output` along
+    the fields, every sample. A plant whose Lie derivatives simplify (the cart-pole's are
+    ``1/(M+m)`` and ``u/(M+m)``) saves the rollout that work; :func:`jaxftc.nlga.design` checks
+    the closed form against the autodiff ones on :meth:`sample_states` and refuses a plant
+    whose two disagree."""
+
     def sample_states(self) -> np.ndarray:
         """States on which the design conditions are checked, shape ``(k, n_states)``.
 

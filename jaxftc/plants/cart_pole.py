@@ -239,6 +239,14 @@ class CartPole(Plant):
     def state_scale(self):
         return (1.0, 2.0, 1.4, 5.0)
 
+    def output_rates(self, x, u, p):
+        """``M1 = 1/(M+m)``, ``M2 = u/(M+m)`` (docs/model.md): the gravity and centripetal
+        terms of ``L_n xbar`` cancel, and ``L_g xbar = (M + m s^2) / ((M+m) D) = 1/(M+m)``.
+        The autodiff derivation evaluates ``sin``/``cos``, ``D`` and the fields at the measured
+        state every sample to get these: about a tenth of a rollout step."""
+        inv = 1.0 / (p.cart_mass + p.pole_mass)
+        return jnp.full_like(u, inv), u * inv
+
     def tracked_output(self, x):
         return x[0]
 
