@@ -96,16 +96,10 @@ def init(params: FilterParams) -> FilterState:
     return FilterState(zero, zero, zero, p0, zero, zero, zero, zero, zero)
 
 
-def _one_minus_exp_over(z: Array) -> Array:
-    """``(1 - exp(-z)) / z`` for ``z >= 0``, smooth through ``z = 0``."""
-    small = z < 1e-4
-    safe = jnp.where(small, 1.0, z)
-    return jnp.where(small, 1.0 - 0.5 * z + z * z / 6.0, -jnp.expm1(-safe) / safe)
-
-
 def _one_minus_exp_over_fast(z: Array) -> Array:
-    """``(1 - exp(-z)) / z`` for ``z >= 0``, to within a few ulp of :func:`_one_minus_exp_over`
-    at about half its cost on CPU (XLA's vectorised ``expm1`` costs about two ``exp``).
+    """``(1 - exp(-z)) / z`` for ``z >= 0``, smooth through ``z = 0``, within 4 ulp of the exact
+    value (``tests/test_filter.py``) at about half the cost of ``-expm1(-z) / z`` on CPU
+    (XLA's vectorised ``expm1`` costs about two ``exp``).
 
     Below ``1e-4`` the same three-term series; on ``[1e-4, 1/2)`` its Taylor polynomial, of the
     degree that makes the truncation error below one ulp of the dtype (``0.5^(d+1) / (d+2)!``:
@@ -147,7 +141,8 @@ def update(
         output,
         coeffs,
         state.started,
-        _one_minus_exp_over,
+        # Not expm1: 0.96-0.98x a whole rollout step at batch 4096 (float32 and float64).
+        _one_minus_exp_over_fast,
     )
     return FilterState(
         m1f, m2f, yf, cov_next, fhat_next, m1, m2, output, jnp.ones_like(state.started)
