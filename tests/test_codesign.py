@@ -64,10 +64,15 @@ def test_gain_derivatives_match_finite_differences(name):
     fd = _gain_fd(s, "controller.input_weight", h)
     np.testing.assert_allclose(dk_dr, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
     dk_dq = jax.jacfwd(lambda q: gain(state_weight=q))(p.state_weight)
+    # Each gain entry's difference carries rounding of about eps |K_i| / h (the two solves);
+    # where the derivative is an exact zero (K_0 ignores Q_j) that is all fd holds (4e-10 on
+    # one machine, 0 on another), so the tolerance is per entry, with a margin of 16.
+    rounding = 16 * np.finfo(np.float64).eps * np.abs(np.asarray(p.gain)) / h
     for j in range(len(p.state_weight)):
         fd = _gain_fd(s, "controller.state_weight", h, index=j)
-        # FD rounding is about eps |K| / h ~ 1e-8 |K|; exact zeros (K_0 ignores Q_j) need atol
-        np.testing.assert_allclose(dk_dq[:, j], fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
+        atol = np.maximum(1e-8 * np.abs(fd).max(), rounding)
+        err = np.abs(np.asarray(dk_dq[:, j]) - fd)
+        assert np.all(err <= atol + 1e-6 * np.abs(fd)), (j, dk_dq[:, j], fd, atol)
     key = s.plant_model.parameter_names[0]  # cart_mass, motor_inertia
 
     def by_nominal(v):
