@@ -1,5 +1,6 @@
 """NLGA design: decoupling, detectability, M1/M2 against paper Eq. 14 and docs/model.md."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -54,11 +55,20 @@ def test_every_own_plants_closed_form_passes_the_designs_check(name):
 
 def test_closed_form_rates_equal_the_autodiff_lie_derivatives():
     d = nlga.plant_design(CartPole(), P)
-    rng = np.random.default_rng(4)
-    for x in states(200, seed=4):
-        u = rng.normal(scale=20.0)
-        np.testing.assert_allclose(d.m1(x, P), d.autodiff().m1(x, P), rtol=1e-13)
-        np.testing.assert_allclose(d.m2(x, u, P), d.autodiff().m2(x, u, P), rtol=1e-13, atol=1e-12)
+    xs = states(200, seed=4)
+    u = jnp.asarray(np.random.default_rng(4).normal(scale=20.0, size=len(xs)))
+
+    def both(design):
+        m1 = jax.vmap(design.m1, (0, None))(xs, P)
+        return m1, jax.vmap(design.m2, (0, 0, None))(xs, u, P)
+
+    (m1, m2), (m1_ad, m2_ad) = (
+        jax.jit(both, static_argnums=0)(d),
+        jax.jit(both, static_argnums=0)(d.autodiff()),
+    )
+    np.testing.assert_allclose(m1, m1_ad, rtol=1e-13)
+    np.testing.assert_allclose(m2, m2_ad, rtol=1e-13, atol=1e-12)
+    assert float(jnp.std(m2)) > 1.0  # u varies: M2 is checked away from 0
 
 
 def test_a_wrong_closed_form_is_refused():
