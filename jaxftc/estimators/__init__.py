@@ -60,12 +60,17 @@ def check_channel(name: str, plant, nominal) -> None:
     estimator = get(name)
     if not estimator.divides_by_m1:
         return
-    out = DecoupledOutput(system(plant), plant.decoupled_output)
+    # The plant's closed-form M1 where it has one (checked by the design, which runs first),
+    # and one compiled program: eagerly, every primitive of the autodiff M1 compiles on its
+    # own (4.3 s of a build against 0.6 s, on a loaded core).
+    out = DecoupledOutput(system(plant), plant.decoupled_output, plant.output_rates)
     states = np.asarray(plant.sample_states(), np.float64)
     dtype = jnp.asarray(nominal[0]).dtype
     xs = jnp.asarray(states, dtype)
     m1 = np.asarray(
-        jax.vmap(lambda x: out.m1(tuple(x[j] for j in range(plant.n_states)), nominal))(xs)
+        jax.jit(
+            jax.vmap(lambda x, p: out.m1(tuple(x[j] for j in range(plant.n_states)), p), (0, None))
+        )(xs, nominal)
     )
     if np.all(m1 > 0) or np.all(m1 < 0):
         return
