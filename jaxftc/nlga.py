@@ -15,6 +15,7 @@ differentiation (``jax.jvp``) and checks both conditions on sample states.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -87,6 +88,47 @@ class DecoupledOutput:
         return lie_derivative(self.output, self.system.disturbance_field, x, params)
 
 
+def _conditions(out: DecoupledOutput, check_closed_form: bool) -> Callable:
+    """The design's checks as one compiled program of ``(sample_states, params)`` (eagerly,
+    every primitive compiles on its own: seconds). The same function object compiles once per
+    shape and dtype: :func:`plant_design` keeps one per plant (:func:`_plant_conditions`)."""
+    system, output, closed_form = out.system, out.output, out.closed_form
+    derived = out.autodiff()
+
+    @jax.jit
+    def conditions(xs, params):
+        grad = jax.vmap(jax.grad(lambda x: output(x, params)))(xs)
+        pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
+        lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
+        gain_d = jax.vmap(lambda x: out.disturbance_gain(x, params))(xs)
+        gain_f = jax.vmap(lambda x: derived.m1(x, params))(xs)
+        norm = jnp.linalg.norm(grad, axis=-1)
+        checks = (
+            gain_d,
+            gain_f,
+            norm * jnp.linalg.norm(pd, axis=-1),
+            norm * jnp.linalg.norm(lf, axis=-1),
+        )
+        if closed_form is None or not check_closed_form:
+            return checks
+        # At u = 1: M2 = L_n xbar + L_g xbar = (dxbar/dx) (n + g).
+        field = jax.vmap(lambda x: system.drift(x, params) + system.input_field(x, params))(xs)
+        one = jnp.ones(xs.shape[:1], xs.dtype)
+        closed = jax.vmap(lambda x, u: jnp.stack(closed_form(x, u, params)))(xs, one)
+        m2 = jnp.sum(grad * field, axis=-1)
+        return checks + ((closed, m2, norm * jnp.linalg.norm(field, axis=-1)),)
+
+    return conditions
+
+
+@functools.cache
+def _plant_conditions(plant, check_closed_form: bool) -> tuple[DecoupledOutput, Callable]:
+    """A plant's design and its compiled checks, made once per plant: every build of a loop
+    re-traced and re-compiled them before (0.6-0.9 s of a repeated build)."""
+    out = DecoupledOutput(system(plant), plant.decoupled_output, plant.output_rates)
+    return out, _conditions(out, check_closed_form)
+
+
 def design(
     system: InputAffineSystem,
     output: ScalarMap,
@@ -96,6 +138,7 @@ def design(
     state_names: tuple[str, ...] | None = None,
     closed_form: Callable[[Array, Array, Any], tuple[Array, Array]] | None = None,
     check_closed_form: bool = True,
+    _compiled: tuple[DecoupledOutput, Callable] | None = None,
 ) -> DecoupledOutput:
     """Derive ``M1``, ``M2`` for ``output`` and check decoupling and detectability.
 
@@ -121,34 +164,11 @@ def design(
     Raises:
         DesignError: naming the first sample state where a condition fails.
     """
-    out = DecoupledOutput(system, output, closed_form)
-    derived = out.autodiff()
+    if _compiled is None:
+        out = DecoupledOutput(system, output, closed_form)
+        _compiled = out, _conditions(out, check_closed_form)
+    out, conditions = _compiled
     xs = jnp.asarray(sample_states)
-
-    # One compiled program (eagerly, every primitive compiles on its own: seconds).
-    @jax.jit
-    def conditions(xs, params):
-        grad = jax.vmap(jax.grad(lambda x: output(x, params)))(xs)
-        pd = jax.vmap(lambda x: system.disturbance_field(x, params))(xs)
-        lf = jax.vmap(lambda x: system.fault_field(x, params))(xs)
-        gain_d = jax.vmap(lambda x: out.disturbance_gain(x, params))(xs)
-        gain_f = jax.vmap(lambda x: derived.m1(x, params))(xs)
-        norm = jnp.linalg.norm(grad, axis=-1)
-        checks = (
-            gain_d,
-            gain_f,
-            norm * jnp.linalg.norm(pd, axis=-1),
-            norm * jnp.linalg.norm(lf, axis=-1),
-        )
-        if closed_form is None or not check_closed_form:
-            return checks
-        # At u = 1: M2 = L_n xbar + L_g xbar = (dxbar/dx) (n + g).
-        field = jax.vmap(lambda x: system.drift(x, params) + system.input_field(x, params))(xs)
-        one = jnp.ones(xs.shape[:1], xs.dtype)
-        closed = jax.vmap(lambda x, u: jnp.stack(closed_form(x, u, params)))(xs, one)
-        m2 = jnp.sum(grad * field, axis=-1)
-        return checks + ((closed, m2, norm * jnp.linalg.norm(field, axis=-1)),)
-
     gain_d, gain_f, scale_d, scale_f, *rates = jax.tree.map(np.asarray, conditions(xs, params))
     names = state_names or tuple(f"x{j + 1}" for j in range(xs.shape[-1]))
 
@@ -228,4 +248,5 @@ def plant_design(plant, params: Any, sample_states: Array | None = None) -> Deco
         state_names=plant.state_names,
         closed_form=plant.output_rates,
         check_closed_form=not own,
+        _compiled=_plant_conditions(plant, not own),
     )
