@@ -148,3 +148,16 @@ def test_generic_design_on_another_system():
     d = nlga.design(sys, lambda x, p: x[1], 2.0, jnp.ones((3, 3)))
     np.testing.assert_allclose(d.m1(jnp.ones(3), 2.0), 1.0)
     np.testing.assert_allclose(d.m2(jnp.ones(3), 0.5, 2.0), 0.5)
+
+
+def test_a_plants_checks_compile_once_and_run_at_every_design():
+    """plant_design keeps a plant's compiled checks (a repeated build no longer recompiles
+    them) and runs them on each call's parameters: tests/test_plants.py's pushed axis is
+    refused twice, the second time through the kept program."""
+    plant = CartPole()
+    nlga.plant_design(plant, P)
+    hits = nlga._plant_conditions.cache_info().hits
+    heavier = P._replace(cart_mass=2.0)
+    d = nlga.plant_design(plant, heavier)
+    assert nlga._plant_conditions.cache_info().hits == hits + 1
+    np.testing.assert_allclose(d.m1(jnp.zeros(4), heavier), 1 / 2.1, rtol=1e-15)
