@@ -125,7 +125,7 @@ def _conditions(out: DecoupledOutput, check_closed_form: bool) -> Callable:
 def _plant_conditions(plant, check_closed_form: bool) -> tuple[DecoupledOutput, Callable]:
     """A plant's design and its compiled checks, made once per plant: every build of a loop
     re-traced and re-compiled them before (0.6-0.9 s of a repeated build)."""
-    out = DecoupledOutput(system(plant), plant.decoupled_output, plant.output_rates)
+    out = plant_output(plant)
     return out, _conditions(out, check_closed_form)
 
 
@@ -138,7 +138,6 @@ def design(
     state_names: tuple[str, ...] | None = None,
     closed_form: Callable[[Array, Array, Any], tuple[Array, Array]] | None = None,
     check_closed_form: bool = True,
-    _compiled: tuple[DecoupledOutput, Callable] | None = None,
 ) -> DecoupledOutput:
     """Derive ``M1``, ``M2`` for ``output`` and check decoupling and detectability.
 
@@ -164,10 +163,13 @@ def design(
     Raises:
         DesignError: naming the first sample state where a condition fails.
     """
-    if _compiled is None:
-        out = DecoupledOutput(system, output, closed_form)
-        _compiled = out, _conditions(out, check_closed_form)
-    out, conditions = _compiled
+    out = DecoupledOutput(system, output, closed_form)
+    conditions = _conditions(out, check_closed_form)
+    return _check(out, conditions, params, sample_states, rtol, state_names)
+
+
+def _check(out, conditions, params, sample_states, rtol, state_names) -> DecoupledOutput:
+    """Run the compiled ``conditions`` (:func:`_conditions`) and raise on the first failure."""
     xs = jnp.asarray(sample_states)
     gain_d, gain_f, scale_d, scale_f, *rates = jax.tree.map(np.asarray, conditions(xs, params))
     names = state_names or tuple(f"x{j + 1}" for j in range(xs.shape[-1]))
@@ -239,14 +241,18 @@ def plant_design(plant, params: Any, sample_states: Array | None = None) -> Deco
     # other plant's, a subclass of one of them too (its fields may differ), at every design.
     own = type(plant).__module__.startswith(__package__ + ".plants.")
     dtype = jnp.asarray(params[0]).dtype
-    return design(
-        system(plant),
-        plant.decoupled_output,
+    out, conditions = _plant_conditions(plant, not own)
+    return _check(
+        out,
+        conditions,
         params,
         jnp.asarray(sample_states, dtype),
-        rtol=float(jnp.finfo(dtype).eps) * 64,
-        state_names=plant.state_names,
-        closed_form=plant.output_rates,
-        check_closed_form=not own,
-        _compiled=_plant_conditions(plant, not own),
+        float(jnp.finfo(dtype).eps) * 64,
+        plant.state_names,
     )
+
+
+def plant_output(plant) -> DecoupledOutput:
+    """A plant's decoupled output as a :class:`DecoupledOutput`, with its closed-form
+    ``output_rates`` if it has them (unchecked: :func:`plant_design` checks it)."""
+    return DecoupledOutput(system(plant), plant.decoupled_output, plant.output_rates)

@@ -184,7 +184,7 @@ class Trajectory(NamedTuple):
 
 def decoupled_output(plant: Plant) -> nlga.DecoupledOutput:
     """The NLGA design of ``plant``'s decoupled output (unchecked; :func:`build` checks it)."""
-    return nlga.DecoupledOutput(nlga.system(plant), plant.decoupled_output, plant.output_rates)
+    return nlga.plant_output(plant)
 
 
 def build(scenario: Scenario, dtype=None) -> ClosedLoop:

@@ -55,7 +55,7 @@ def check_channel(name: str, plant, nominal) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from ..nlga import DecoupledOutput, DesignError, system
+    from ..nlga import DesignError, plant_output
 
     estimator = get(name)
     if not estimator.divides_by_m1:
@@ -63,7 +63,7 @@ def check_channel(name: str, plant, nominal) -> None:
     # The plant's closed-form M1 where it has one (checked by the design, which runs first),
     # and one compiled program: eagerly, every primitive of the autodiff M1 compiles on its
     # own (4.3 s of a build against 0.6 s, on a loaded core).
-    out = DecoupledOutput(system(plant), plant.decoupled_output, plant.output_rates)
+    out = plant_output(plant)
     states = np.asarray(plant.sample_states(), np.float64)
     dtype = jnp.asarray(nominal[0]).dtype
     xs = jnp.asarray(states, dtype)
