@@ -47,6 +47,20 @@ XLA_MODES = {
     "commands": COMMANDS_FLAGS,
 }
 PINNED_MODES = ("one-core",)
+# `huge-pages`: `commands`' flags, and glibc's malloc asked (``GLIBC_TUNABLES``, glibc >= 2.35)
+# to back the memory it maps with transparent huge pages (``madvise``; the kernel's THP mode
+# must be ``madvise`` or ``always``). A process setting, made when the process starts, for
+# arrays of tens of MB: each call's fresh output is then faulted in 2 MiB pages instead of
+# 4 KiB ones (on this benchmark's 2-core VM a 64 MiB output costs ~50 ms of page faults with
+# 4 KiB pages), and long streams are read across fewer page boundaries. Only the filter
+# benchmark, whose streams are that large, runs it.
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+PROCESS_ENV = {"huge-pages": {"GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}}
+HUGE_PAGES_NOTE = (
+    "`huge-pages`: `commands`' flags and `GLIBC_TUNABLES=" + HUGE_PAGES_TUNABLE + "` (glibc's "
+    "malloc backs the memory it maps with transparent huge pages), a setting made when the "
+    "process starts, for streams of tens of MB."
+)
 MODES_NOTE = (
     "XLA `default`: no flags; `fused-loop`: "
     f"`XLA_FLAGS={FUSED_LOOP_FLAG}` (the scan compiled into one kernel); `one-core`: no flags, "
@@ -61,8 +75,33 @@ def xla_env(mode: str, devices: int) -> dict[str, str]:
     """Environment of a worker process: ``devices`` XLA CPU devices (1 in a pinned mode) and the
     ``mode`` flags."""
     devices = 1 if mode in PINNED_MODES else devices
-    flags = f"--xla_force_host_platform_device_count={devices} {XLA_MODES[mode]}".strip()
-    return {"XLA_FLAGS": flags}
+    xla = XLA_MODES["commands"] if mode in PROCESS_ENV else XLA_MODES[mode]
+    env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} {xla}".strip()}
+    for name, value in PROCESS_ENV.get(mode, {}).items():
+        env[name] = ":".join(v for v in (os.environ.get(name, ""), value) if v)
+    return env
+
+
+def huge_pages_in_use() -> dict:
+    """This process's ``GLIBC_TUNABLES``, the kernel's THP mode and how much of its anonymous
+    memory is in huge pages now (``AnonHugePages``, KiB; Linux), as evidence of what a
+    ``huge-pages`` worker ran with."""
+    out = {"glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    for key, path in (
+        ("thp_enabled", "/sys/kernel/mm/transparent_hugepage/enabled"),
+        ("smaps_rollup", "/proc/self/smaps_rollup"),
+    ):
+        try:
+            text = Path(path).read_text()
+        except OSError:
+            continue
+        if key == "thp_enabled":
+            out[key] = text.strip()
+        else:
+            for line in text.splitlines():
+                if line.startswith("AnonHugePages:"):
+                    out["anon_huge_pages_kib"] = int(line.split()[1])
+    return out
 
 
 def resources(mode: str) -> str:
@@ -205,7 +244,13 @@ def per_mode_line(title: str, per_mode: dict[str, dict[int, float]]) -> str:
     )
 
 
-MODE_STYLES = {"default": "-", "fused-loop": "--", "one-core": ":", "commands": "-."}
+MODE_STYLES = {
+    "default": "-",
+    "fused-loop": "--",
+    "one-core": ":",
+    "commands": "-.",
+    "huge-pages": (0, (1, 1, 4, 1)),
+}
 
 
 def plot_modes(
@@ -220,11 +265,14 @@ def plot_modes(
 ) -> None:
     """The ``{key}_1`` (and ``{key}_n``) curves of every mode of ``results[dtype, mode]``."""
     for mode, style in MODE_STYLES.items():
+        if (dtype, mode) not in results:
+            continue
         rs = results[dtype, mode]["rows"]
         ax.plot(
             [r["batch"] for r in rs],
             [r[f"{key}_1"] for r in rs],
-            markers[0] + style,
+            marker=markers[0],
+            linestyle=style,
             c=colors[0],
             label=f"{name} 1 dev, {mode}",
         )
@@ -232,7 +280,8 @@ def plot_modes(
         if sh:
             ax.plot(
                 *zip(*sh, strict=True),
-                markers[1] + style,
+                marker=markers[1],
+                linestyle=style,
                 c=colors[1],
                 label=f"{name} {ndev} dev, {mode}",
             )

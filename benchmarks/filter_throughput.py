@@ -16,7 +16,11 @@ The streams are what the filter sees in the closed loop: ``y``, ``M1``, ``M2`` o
 rollout of the default scenario, plus independent measurement noise per stream.
 
 Each dtype runs in its own interpreter (x64 off for float32) with as many XLA CPU devices as
-logical cores. Writes ``filter_throughput.{md,json,png}`` under ``--out``.
+logical cores, once per XLA mode of ``_common.XLA_MODES`` and once more as ``huge-pages``
+(``commands``' flags, and ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` so that glibc's malloc
+backs large arrays with transparent huge pages: the 64 MiB streams and outputs here are
+otherwise faulted in 4 KiB pages at every call). Writes ``filter_throughput.{md,json,png}``
+under ``--out``.
 """
 
 from __future__ import annotations
@@ -218,6 +222,7 @@ def worker(spec: dict) -> dict:
             profile[f"fast_copies_per_iteration_B{batch}"] = ops["copy"]
         del y, m1, m2, args1, fns
 
+    profile["huge_pages"] = cm.huge_pages_in_use()
     if not spec.get("profile", True):
         return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
     # Profile: cost of one scan iteration (from B = 1) and the effect of unrolling the scan.
@@ -248,7 +253,7 @@ def worker(spec: dict) -> dict:
     return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
 
 
-MODES = tuple(cm.XLA_MODES)
+MODES = (*cm.XLA_MODES, "huge-pages")
 
 
 def main(argv=None) -> int:
@@ -323,8 +328,11 @@ def main(argv=None) -> int:
     all_equal = all(r["equal"] for r in rows)
     f32_rows = [r for r in rows if r["dtype"] == "float32"]
     head = max(f32_rows, key=best)
-    head_flags = cm.xla_env(head["xla"], ncores)["XLA_FLAGS"]
+    head_env = cm.xla_env(head["xla"], ncores)
+    head_flags = head_env["XLA_FLAGS"]
     head_pinned = " (worker pinned to one core)" if head["xla"] in cm.PINNED_MODES else ""
+    if "GLIBC_TUNABLES" in head_env:
+        head_pinned += f", `GLIBC_TUNABLES={head_env['GLIBC_TUNABLES']}`"
     headline = (
         f"Headline: {best(head) / 1e6:.0f} M filter-steps/s in float32 "
         f"({'PASS' if best(head) >= GOAL_RATE else 'FAIL'} against {GOAL_RATE / 1e6:.0f} M/s): "
@@ -401,6 +409,17 @@ def main(argv=None) -> int:
         prof_lines.append(
             cm.per_mode_line(f"{dtype}, ns per run_batch loop iteration (1 device)", per_iter)
         )
+    for dtype in ("float32", "float64"):
+        pages = {m: results[dtype, m]["profile"].get("huge_pages", {}) for m in MODES}
+        prof_lines.append(
+            f"- {dtype}, anonymous memory in transparent huge pages at the worker's end "
+            "(`AnonHugePages`, MiB): "
+            + ", ".join(
+                f"{m} {cm.fmt(pages[m].get('anon_huge_pages_kib', float('nan')) / 1024)}"
+                for m in MODES
+            )
+            + f"; kernel THP mode `{pages[MODES[0]].get('thp_enabled', '?')}`"
+        )
     md = "\n".join(
         [
             "# Filter throughput (filter-steps/s)",
@@ -421,7 +440,7 @@ def main(argv=None) -> int:
             "communication. vmap(run): `vmap` of `jaxftc.adaptive_filter.run` over the streams; "
             f"{ndev} dev: sharded with `shard_map`. NumPy: "
             "`baselines.numpy_filter_run`, vectorised over the batch, one core. Python: per-sample "
-            "loop on floats (float64), B = 1. " + cm.MODES_NOTE,
+            "loop on floats (float64), B = 1. " + cm.MODES_NOTE + " " + cm.HUGE_PAGES_NOTE,
             "",
             f"Estimates of vmap(run) and run_batch equal to NumPy's (and the Python loop's, 1e-12) "
             f"within tolerance {TOLERANCE}, sharded equal to one device bit for bit: "

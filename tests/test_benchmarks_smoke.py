@@ -136,6 +136,19 @@ def test_slopes_and_goal_helpers():
     assert cm.paired_ratio([2.0, 4.0, 9.0], [1.0, 1.0, 1.0]) == 4.0
 
 
+def test_huge_pages_mode_adds_the_tunable_to_the_commands_flags(monkeypatch):
+    # The filter benchmark's huge-pages worker: commands' XLA flags, and glibc's hugetlb tunable
+    # appended to the user's own tunables (colon-separated), which it must not drop.
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    env = cm.xla_env("huge-pages", 2)
+    assert env["XLA_FLAGS"] == cm.xla_env("commands", 2)["XLA_FLAGS"]
+    assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    assert cm.xla_env("huge-pages", 2)["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
+    assert "GLIBC_TUNABLES" not in cm.xla_env("commands", 2)
+    assert cm.huge_pages_in_use()["glibc_tunables"] == ""
+
+
 def test_startup_benchmark_times_each_statement_in_each_environment(tmp_path):
     # --against an empty directory: the same environment twice, interleaved; both timed, and
     # each environment labelled with the ml_dtypes it imports (the installed one, both times).
