@@ -229,7 +229,11 @@ def run_batch(
     ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000``
     (in ``XLA_FLAGS``, set before JAX starts): the whole loop then compiles to one kernel,
     with no per-step dispatch, which pays most at a few hundred to a few thousand streams per
-    device.
+    device. For streams of tens of MB, start the process with
+    ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc >= 2.35, transparent huge pages ``madvise``
+    or ``always``): glibc maps every output above 32 MiB afresh, and with 4 KiB pages faulting
+    it in can cost as much as the filter (2^24 filter-steps per call on a 2-core VM: 218 M/s
+    with 4 KiB pages, 450 M/s with huge pages; ``benchmarks/filter_throughput.py``).
 
     Composes with ``jit``, ``vmap`` (over an extra leading axis) and ``grad``.
 
