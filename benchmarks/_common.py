@@ -87,20 +87,13 @@ def huge_pages_in_use() -> dict:
     memory is in huge pages now (``AnonHugePages``, KiB; Linux), as evidence of what a
     ``huge-pages`` worker ran with."""
     out = {"glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
-    for key, path in (
-        ("thp_enabled", "/sys/kernel/mm/transparent_hugepage/enabled"),
-        ("smaps_rollup", "/proc/self/smaps_rollup"),
-    ):
-        try:
-            text = Path(path).read_text()
-        except OSError:
-            continue
-        if key == "thp_enabled":
-            out[key] = text.strip()
-        else:
-            for line in text.splitlines():
-                if line.startswith("AnonHugePages:"):
-                    out["anon_huge_pages_kib"] = int(line.split()[1])
+    try:
+        out["thp_enabled"] = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text().strip()
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines():
+            if line.startswith("AnonHugePages:"):
+                out["anon_huge_pages_kib"] = int(line.split()[1])
+    except OSError:  # not Linux, or no THP
+        pass
     return out
 
 

@@ -122,11 +122,15 @@ def _conditions(out: DecoupledOutput, check_closed_form: bool) -> Callable:
 
 
 @functools.cache
-def _plant_conditions(plant, check_closed_form: bool) -> tuple[DecoupledOutput, Callable]:
+def _plant_conditions(plant) -> tuple[DecoupledOutput, Callable]:
     """A plant's design and its compiled checks, made once per plant: every build of a loop
-    re-traced and re-compiled them before (0.6-0.9 s of a repeated build)."""
+    re-traced and re-compiled them before (0.6-0.9 s of a repeated build).
+
+    jaxftc's own plants' closed forms are checked by its tests (tests/test_nlga.py); any other
+    plant's, a subclass of one of them too (its fields may differ), at every design."""
+    own = type(plant).__module__.startswith(__package__ + ".plants.")
     out = plant_output(plant)
-    return out, _conditions(out, check_closed_form)
+    return out, _conditions(out, check_closed_form=not own)
 
 
 def design(
@@ -237,11 +241,8 @@ def plant_design(plant, params: Any, sample_states: Array | None = None) -> Deco
     """
     if sample_states is None:
         sample_states = plant.sample_states()
-    # jaxftc's own plants' closed forms are checked by its tests (tests/test_nlga.py); any
-    # other plant's, a subclass of one of them too (its fields may differ), at every design.
-    own = type(plant).__module__.startswith(__package__ + ".plants.")
     dtype = jnp.asarray(params[0]).dtype
-    out, conditions = _plant_conditions(plant, not own)
+    out, conditions = _plant_conditions(plant)
     return _check(
         out,
         conditions,

@@ -13,6 +13,8 @@ docs/model.md ("Rival estimators") for the equations and the default gains.
 
 from __future__ import annotations
 
+import functools
+
 from .base import Estimator as Estimator
 from .base import Gain as Gain
 from .dob import DisturbanceObserver as DisturbanceObserver
@@ -51,27 +53,17 @@ def check_channel(name: str, plant, nominal) -> None:
     Raises:
         DesignError: naming the estimator, the plant and two states of opposite ``M1``.
     """
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from ..nlga import DesignError, plant_output
+    from ..nlga import DesignError
 
     estimator = get(name)
     if not estimator.divides_by_m1:
         return
-    # The plant's closed-form M1 where it has one (checked by the design, which runs first),
-    # and one compiled program: eagerly, every primitive of the autodiff M1 compiles on its
-    # own (4.3 s of a build against 0.6 s, on a loaded core).
-    out = plant_output(plant)
     states = np.asarray(plant.sample_states(), np.float64)
     dtype = jnp.asarray(nominal[0]).dtype
-    xs = jnp.asarray(states, dtype)
-    m1 = np.asarray(
-        jax.jit(
-            jax.vmap(lambda x, p: out.m1(tuple(x[j] for j in range(plant.n_states)), p), (0, None))
-        )(xs, nominal)
-    )
+    m1 = np.asarray(_m1_at_states(plant)(jnp.asarray(states, dtype), nominal))
     if np.all(m1 > 0) or np.all(m1 < 0):
         return
 
@@ -85,6 +77,26 @@ def check_channel(name: str, plant, nominal) -> None:
         f"{plant.name!r}: M1 = {m1[i]:.3g} at {where(i)} and {m1[j]:.3g} at {where(j)} "
         "(use nlga or kalman, which do not divide by M1)"
     )
+
+
+@functools.cache
+def _m1_at_states(plant):
+    """``M1`` of ``plant``'s decoupled output at a batch of states, ``(states, nominal)``, as
+    one compiled program kept per plant (as :func:`jaxftc.nlga.plant_design` keeps its
+    checks): the closed form where the plant has one (checked by the design, which runs
+    first). Eagerly, every primitive of the autodiff ``M1`` compiles on its own (4.3 s of a
+    build against 0.6 s, on a loaded core); a fresh program per call recompiled at every
+    build of a loop that divides by ``M1``."""
+    import jax
+
+    from ..nlga import plant_output
+
+    out = plant_output(plant)
+
+    def m1(x, nominal):
+        return out.m1(tuple(x[j] for j in range(plant.n_states)), nominal)
+
+    return jax.jit(jax.vmap(m1, (0, None)))
 
 
 def get(name: str) -> Estimator:
