@@ -63,22 +63,41 @@ def _main(argv):
     return main(argv)
 
 
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    out = tmp_path_factory.mktemp("compare") / "out"
-    argv = ["--plant", "two_mass", "--estimators", "nlga,eso", "--tune-steps", "2"]
-    argv += ["--batch", "2", "--runs", "6", "--out", str(out), "--no-progress"]
-    argv += ["--set", "montecarlo.duration=2.0", "--set", "plant.kind=two_mass"]
+def _compare_process(argv) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "compare", *argv], capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+def _processes() -> int:
     import os
 
-    cores = os.sched_getaffinity(0)
-    assert _main(argv) == 0
-    assert os.sched_getaffinity(0) == cores  # an in-process call gives the cores back
-    return out, argv
+    return min(2, len(os.sched_getaffinity(0)))
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A small comparison as a user runs it: its own process, its jobs shared by one pinned
+    process per core (two here). A copy is kept as it was for the layout test, since the
+    resume test rewrites the outputs."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("compare")
+    argv = ["--plant", "two_mass", "--estimators", "nlga,eso", "--tune-steps", "2"]
+    argv += ["--batch", "2", "--runs", "6", "--no-progress"]
+    argv += ["--set", "montecarlo.duration=2.0", "--set", "plant.kind=two_mass"]
+    out = root / "out"
+    _compare_process([*argv, "--out", str(out), "--local-processes", str(_processes())])
+    shutil.copytree(out, root / "as_run")
+    return out, [*argv, "--out", str(out)], root / "as_run"
 
 
 def test_compare_writes_the_leaderboard(small):
-    out, _ = small
+    out, *_ = small
     for name in ("leaderboard.md", "leaderboard.json", "leaderboard.csv", "run.json"):
         assert (out / name).is_file()
     for name in ("ecdf_tracking_rmse.png", "tuned_gains.png", "two_mass/estimates.png"):
@@ -103,7 +122,7 @@ def test_leaderboard_numbers_are_the_monte_carlo_runs(small):
     containing it) recomputed here from the Monte Carlo's runs.csv."""
     from montecarlo.report import read_csv
 
-    out, _ = small
+    out, *_ = small
     board = json.loads((out / "leaderboard.json").read_text())
     for variant in ("default", "tuned"):
         runs = read_csv(out / "two_mass" / variant / "runs.csv")
@@ -132,13 +151,18 @@ def test_leaderboard_numbers_are_the_monte_carlo_runs(small):
 def test_compare_resumes_without_recomputing(small):
     """A rerun of the same command finds every job done (the tuned.json and Monte Carlo
     outputs are not rewritten) and rebuilds the same leaderboard; a half-done Monte Carlo
-    (summary removed) is completed from its chunks."""
-    out, argv = small
+    (summary removed) is completed from its chunks. The rerun is in this process, and gives
+    the cores back when it returns."""
+    import os
+
+    out, argv, _ = small
     board = json.loads((out / "leaderboard.json").read_text())
     tuned = out / "two_mass" / "tune" / "nlga" / "tuned.json"
     stamp = tuned.stat().st_mtime_ns
     (out / "two_mass" / "tuned" / "summary.json").unlink()
+    cores = os.sched_getaffinity(0)
     assert _main(argv) == 0
+    assert os.sched_getaffinity(0) == cores
     assert tuned.stat().st_mtime_ns == stamp
     again = json.loads((out / "leaderboard.json").read_text())
     assert again["plants"] == board["plants"]
@@ -202,32 +226,15 @@ def test_reads_a_jaxftc_scenario_file(tmp_path):
     assert scenarios["linear_axis"].simulation.dtype == "float64"  # the file sets it
 
 
-def _compare_process(argv) -> None:
-    import subprocess
-    import sys
-
-    proc = subprocess.run(
-        [sys.executable, "-m", "compare", *argv], capture_output=True, text=True, timeout=900
-    )
-    assert proc.returncode == 0, proc.stderr
-
-
 @pytest.mark.slow
 def test_the_layout_of_processes_changes_no_result(small, tmp_path):
-    """The same comparison with its jobs shared by two pinned processes (the default on two
-    cores) and in one process: the same tuned gains, held-out runs (runs.csv as text) and
+    """The fixture's comparison (its jobs shared by two pinned processes, the default on two
+    cores) run again in one process: the same tuned gains, held-out runs (runs.csv as text) and
     leaderboard, bit for bit; run.json says which layout ran and which process computed what."""
-    import os
-
-    _, argv = small
-    i = argv.index("--out")
-    argv = argv[:i] + argv[i + 2 :]
-    n = min(2, len(os.sched_getaffinity(0)))
-    outs = {}
-    for processes in (n, 1):
-        outs[processes] = out = tmp_path / f"p{processes}"
-        _compare_process([*argv, "--out", str(out), "--local-processes", str(processes)])
-    shared, alone = outs[n], outs[1]
+    _, argv, shared = small
+    n = _processes()
+    alone = tmp_path / "p1"
+    _compare_process([*argv[:-2], "--out", str(alone), "--local-processes", "1"])
     a = json.loads((shared / "leaderboard.json").read_text())
     b = json.loads((alone / "leaderboard.json").read_text())
     assert a["plants"] == b["plants"]
