@@ -12,7 +12,8 @@ without the file writing).
 Then, unless ``--no-cli``, the issue-12 goal: ``jaxftc montecarlo --runs N --dtype float32`` as a
 user types it, timed from process start to exit (under 30 s for 10,000 runs on 2 cores, of
 which under 10 % and 3 s after the last chunk), in the default layout (one pinned process per
-core) and the others (``--local-processes 1``; one process with a device per core).
+core; ``--first-runs`` first runs, their median the goal's number) and the others
+(``--local-processes 1``; one process with a device per core).
 
 Writes ``montecarlo_throughput.md`` and ``.json`` (machine, versions) in ``--out``.
 """
@@ -45,6 +46,13 @@ def main() -> int:
     )
     p.add_argument(
         "--no-cli", action="store_true", help="skip the end-to-end CLI runs (one per layout)"
+    )
+    p.add_argument(
+        "--first-runs",
+        type=int,
+        default=None,
+        help="first runs (empty compilation cache) of the default command, whose median is the "
+        "goal's number (default 3; --quick: 1)",
     )
     args = p.parse_args()
     runs = args.runs or (1000 if args.quick else 10_000)
@@ -116,7 +124,8 @@ def main() -> int:
         "load_average": os.getloadavg(),
     }
     if not args.no_cli:
-        result["cli"] = cli_layouts(runs, duration, args.devices)
+        first_runs = args.first_runs or (1 if args.quick else 3)
+        result["cli"] = cli_layouts(runs, duration, args.devices, first_runs)
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "montecarlo_throughput.json", result)
     md = [
@@ -163,11 +172,15 @@ GOAL_TAIL_S = 3.0
 """... and under 3 s at any size."""
 
 
-def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
-    """``jaxftc montecarlo --runs N --dtype float32`` as a user types it, timed from process
-    start to exit, once per layout: no layout flag (the default: one pinned process per core),
-    ``--local-processes 1`` (one process, one XLA device), and one process with one XLA device
-    per core. Reads each run's ``run.json`` for its parts; checks the runs agree."""
+def cli_layouts(runs: int, duration: float, cores: int, first_runs: int = 3) -> list[dict]:
+    """``jaxftc montecarlo --runs N --dtype float32`` exactly as a user types it (the progress
+    bar on; its stderr discarded), timed from process start to exit: the default layout (one
+    pinned process per core) ``first_runs`` times with an empty compilation cache (a user's
+    first run; the others interleaved between them, so that a slow spell of the host does not
+    fall on one layout), ``--local-processes 1`` (one process, one XLA device), one process
+    with one XLA device per core, and the default once more with the cache its first run
+    wrote (a run repeated). Reads each run's ``run.json`` for its parts; checks the runs
+    agree."""
     import csv
     import subprocess
     import tempfile
@@ -177,15 +190,16 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
     base = [sys.executable, "-m", "jaxftc", "montecarlo", "--runs", str(runs)]
     if duration != 20.0:
         base += ["--set", f"montecarlo.duration={duration}"]
-    base += ["--dtype", "float32", "--no-progress"]
+    base += ["--dtype", "float32"]
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(
         f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
     )
-    # Each layout's first run with an empty compilation cache (a user's first run), then the
-    # default once more with the cache it wrote (a run repeated).
-    layouts = [
-        ("no layout flag (the default)", [], {}),
+    default = "no layout flag (the default)"
+    # (label, extra arguments, extra environment, compilation cache): an empty cache for every
+    # run but the repeated one, which reuses the first run's.
+    layouts = [(f"{default}, first run 1", [], {}, "first1")]
+    others = [
         ("`--local-processes 1`: 1 process, 1 XLA device", ["--local-processes", "1"], {}),
         (
             f"`--local-processes 1`, {cores} XLA devices",
@@ -194,17 +208,25 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
         ),
         ("no layout flag, run again (compilation cache warm)", [], {}),
     ]
+    for k, (label, extra, env_extra) in enumerate(others):
+        layouts.append((label, extra, env_extra, "first1" if "warm" in label else f"other{k}"))
+        if k + 2 <= first_runs:
+            layouts.append((f"{default}, first run {k + 2}", [], {}, f"first{k + 2}"))
+    layouts += [
+        (f"{default}, first run {k}", [], {}, f"first{k}") for k in range(5, first_runs + 1)
+    ]
     out, reference = [], None
     with tempfile.TemporaryDirectory() as tmp:
-        for k, (label, extra, env_extra) in enumerate(layouts):
+        for k, (label, extra, env_extra, cache_name) in enumerate(layouts):
             d = Path(tmp) / str(k)
-            cache = Path(tmp) / f"cache{0 if k == len(layouts) - 1 else k}"
+            cache = Path(tmp) / f"cache_{cache_name}"
             t0 = time.perf_counter()
             subprocess.run(
                 base + extra + ["--out", str(d)],
                 env={**env, **env_extra, "JAXFTC_COMPILATION_CACHE": str(cache)},
                 check=True,
                 stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
                 cwd=HERE.parent,
             )
             wall = time.perf_counter() - t0
@@ -220,6 +242,7 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
             out.append(
                 dict(
                     layout=label,
+                    first_run_of_the_default=label.startswith(f"{default}, first run"),
                     command=" ".join(["jaxftc"] + base[3:] + extra),
                     env=env_extra,
                     run_layout=run.get("layout"),
@@ -245,30 +268,39 @@ def cli_layouts(runs: int, duration: float, cores: int) -> list[dict]:
 
 
 def cli_markdown(rows: list[dict], runs: int, duration: float) -> list[str]:
+    import numpy as np
+
     first = rows[0]
     goal = runs >= 10_000 and duration >= 20.0
-    tail = first["after_chunks_s"]
+    cold = [r for r in rows if r.get("first_run_of_the_default")]
+    walls = [r["command_s"] for r in cold]
+    median = float(np.median(walls))
     lines = [
         "## The whole command, as a user runs it",
         "",
-        f"`{first['command']}`, timed from process start to exit (the default row: no flag "
-        "but the output directory), once per layout with an empty compilation cache (a first "
-        "run), then the default again with the cache it left (a repeated run). Parts from "
-        "`run.json`: before = start-up, imports and validation before the run begins; "
-        "compile = the chunk program (in the default layout compiled once, by the first "
-        "process on every core, and loaded by the other from the compilation cache: "
-        "`run.json` `compiled_for_others`); compute = the chunks; tail = statistics, "
-        "runs.csv, summary.json and the plots after the last chunk.",
+        f"`{first['command']}`, exactly as typed (the progress bar on), timed from process "
+        f"start to exit: the default layout {len(cold)} times with an empty compilation cache "
+        "(a user's first run; the other layouts' runs between them), each other layout once "
+        "with an empty cache, and the default again with the cache its first run left (a "
+        "repeated run). Parts from `run.json`: before = start-up, imports and validation "
+        "before the run begins; compile = the chunk program (in the default layout compiled "
+        "once, by the first process on every core, and loaded by the other from the "
+        "compilation cache: `run.json` `compiled_for_others`); compute = the chunks; tail = "
+        "statistics, runs.csv, summary.json and the plots after the last chunk.",
         "",
     ]
     if goal:
-        ok = first["command_s"] < GOAL_COMMAND_S
-        tail_ok = tail < GOAL_TAIL_S and tail / first["command_s"] < GOAL_TAIL_FRACTION
+        ok = median < GOAL_COMMAND_S
+        tails = [r["after_chunks_s"] for r in cold]
+        fractions = [r["after_chunks_s"] / r["command_s"] for r in cold]
+        tail_ok = max(tails) < GOAL_TAIL_S and max(fractions) < GOAL_TAIL_FRACTION
+        each = " / ".join(f"{w:.1f}" for w in walls)
         lines += [
-            f"- **whole command {first['command_s']:.1f} s** (goal < {GOAL_COMMAND_S:g} s): "
-            f"{'PASS' if ok else 'FAIL'}",
-            f"- tail {tail:.2f} s = {tail / first['command_s']:.1%} of it (goal < "
-            f"{GOAL_TAIL_FRACTION:.0%} and < {GOAL_TAIL_S:g} s): {'PASS' if tail_ok else 'FAIL'}",
+            f"- **whole command, first runs: median {median:.1f} s** ({each} s; goal < "
+            f"{GOAL_COMMAND_S:g} s): {'PASS' if ok else 'FAIL'}",
+            f"- tail in those runs {' / '.join(f'{t:.2f}' for t in tails)} s, at most "
+            f"{max(fractions):.1%} of its command (goal < {GOAL_TAIL_FRACTION:.0%} and < "
+            f"{GOAL_TAIL_S:g} s): {'PASS' if tail_ok else 'FAIL'}",
             "",
         ]
     lines += [
