@@ -55,6 +55,8 @@ def main() -> int:
         "goal's number (default 3; --quick: 1)",
     )
     args = p.parse_args()
+    if args.first_runs is not None and args.first_runs < 1:
+        p.error(f"--first-runs = {args.first_runs}: must be at least 1")
     runs = args.runs or (1000 if args.quick else 10_000)
     duration = args.duration or (5.0 if args.quick else 20.0)
 
