@@ -55,7 +55,9 @@ PINNED_MODES = ("one-core",)
 # 4 KiB pages), and long streams are read across fewer page boundaries. Only the filter
 # benchmark, whose streams are that large, runs it.
 HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
-PROCESS_ENV = {"huge-pages": {"GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}}
+PROCESS_MODES = {"huge-pages": ("commands", {"GLIBC_TUNABLES": HUGE_PAGES_TUNABLE})}
+"""Modes that are an XLA mode in a process started with more environment: ``mode -> (XLA
+mode, variables appended to the user's own)``."""
 HUGE_PAGES_NOTE = (
     "`huge-pages`: `commands`' flags and `GLIBC_TUNABLES=" + HUGE_PAGES_TUNABLE + "` (glibc's "
     "malloc backs the memory it maps with transparent huge pages), a setting made when the "
@@ -75,9 +77,10 @@ def xla_env(mode: str, devices: int) -> dict[str, str]:
     """Environment of a worker process: ``devices`` XLA CPU devices (1 in a pinned mode) and the
     ``mode`` flags."""
     devices = 1 if mode in PINNED_MODES else devices
-    xla = XLA_MODES["commands"] if mode in PROCESS_ENV else XLA_MODES[mode]
-    env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices} {xla}".strip()}
-    for name, value in PROCESS_ENV.get(mode, {}).items():
+    xla_mode, extra = PROCESS_MODES.get(mode, (mode, {}))
+    flags = f"--xla_force_host_platform_device_count={devices} {XLA_MODES[xla_mode]}".strip()
+    env = {"XLA_FLAGS": flags}
+    for name, value in extra.items():
         env[name] = ":".join(v for v in (os.environ.get(name, ""), value) if v)
     return env
 

@@ -198,28 +198,35 @@ def cli_layouts(runs: int, duration: float, cores: int, first_runs: int = 3) -> 
         f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f
     )
     default = "no layout flag (the default)"
-    # (label, extra arguments, extra environment, compilation cache): an empty cache for every
-    # run but the repeated one, which reuses the first run's.
-    layouts = [(f"{default}, first run 1", [], {}, "first1")]
+    # (label, extra arguments, extra environment, compilation cache, a first run of the
+    # default): an empty cache for every run but the repeated one, which reuses the first's.
+    firsts = [
+        (f"{default}, first run {k}", [], {}, f"first{k}", True) for k in range(1, first_runs + 1)
+    ]
     others = [
-        ("`--local-processes 1`: 1 process, 1 XLA device", ["--local-processes", "1"], {}),
+        (
+            "`--local-processes 1`: 1 process, 1 XLA device",
+            ["--local-processes", "1"],
+            {},
+            "one",
+            False,
+        ),
         (
             f"`--local-processes 1`, {cores} XLA devices",
             ["--local-processes", "1"],
             {"XLA_FLAGS": f"{env['XLA_FLAGS']} --xla_force_host_platform_device_count={cores}"},
+            "devices",
+            False,
         ),
-        ("no layout flag, run again (compilation cache warm)", [], {}),
+        ("no layout flag, run again (compilation cache warm)", [], {}, "first1", False),
     ]
-    for k, (label, extra, env_extra) in enumerate(others):
-        layouts.append((label, extra, env_extra, "first1" if "warm" in label else f"other{k}"))
-        if k + 2 <= first_runs:
-            layouts.append((f"{default}, first run {k + 2}", [], {}, f"first{k + 2}"))
-    layouts += [
-        (f"{default}, first run {k}", [], {}, f"first{k}") for k in range(5, first_runs + 1)
-    ]
+    layouts = firsts[:1]
+    for k, other in enumerate(others):  # the first runs interleaved with the others
+        layouts += [other, *firsts[k + 1 : k + 2]]
+    layouts += firsts[len(others) + 1 :]
     out, reference = [], None
     with tempfile.TemporaryDirectory() as tmp:
-        for k, (label, extra, env_extra, cache_name) in enumerate(layouts):
+        for k, (label, extra, env_extra, cache_name, first_run) in enumerate(layouts):
             d = Path(tmp) / str(k)
             cache = Path(tmp) / f"cache_{cache_name}"
             t0 = time.perf_counter()
@@ -244,7 +251,7 @@ def cli_layouts(runs: int, duration: float, cores: int, first_runs: int = 3) -> 
             out.append(
                 dict(
                     layout=label,
-                    first_run_of_the_default=label.startswith(f"{default}, first run"),
+                    first_run_of_the_default=first_run,
                     command=" ".join(["jaxftc"] + base[3:] + extra),
                     env=env_extra,
                     run_layout=run.get("layout"),

@@ -93,7 +93,7 @@ def small(tmp_path_factory):
     out = root / "out"
     _compare_process([*argv, "--out", str(out), "--local-processes", str(_processes())])
     shutil.copytree(out, root / "as_run")
-    return out, [*argv, "--out", str(out)], root / "as_run"
+    return out, argv, root / "as_run"
 
 
 def test_compare_writes_the_leaderboard(small):
@@ -161,7 +161,7 @@ def test_compare_resumes_without_recomputing(small):
     stamp = tuned.stat().st_mtime_ns
     (out / "two_mass" / "tuned" / "summary.json").unlink()
     cores = os.sched_getaffinity(0)
-    assert _main(argv) == 0
+    assert _main([*argv, "--out", str(out)]) == 0
     assert os.sched_getaffinity(0) == cores
     assert tuned.stat().st_mtime_ns == stamp
     again = json.loads((out / "leaderboard.json").read_text())
@@ -234,7 +234,7 @@ def test_the_layout_of_processes_changes_no_result(small, tmp_path):
     _, argv, shared = small
     n = _processes()
     alone = tmp_path / "p1"
-    _compare_process([*argv[:-2], "--out", str(alone), "--local-processes", "1"])
+    _compare_process([*argv, "--out", str(alone), "--local-processes", "1"])
     a = json.loads((shared / "leaderboard.json").read_text())
     b = json.loads((alone / "leaderboard.json").read_text())
     assert a["plants"] == b["plants"]
