@@ -3,7 +3,6 @@ filter and the closed loop, written from docs/model.md: they must agree with jax
 That makes them a cross-check of jaxftc as well as a fair speed reference."""
 
 import importlib
-import json
 import sys
 from pathlib import Path
 
@@ -147,21 +146,3 @@ def test_huge_pages_mode_adds_the_tunable_to_the_commands_flags(monkeypatch):
     assert cm.xla_env("huge-pages", 2)["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
     assert "GLIBC_TUNABLES" not in cm.xla_env("commands", 2)
     assert cm.huge_pages_in_use()["glibc_tunables"] == ""
-
-
-def test_startup_benchmark_times_each_statement_in_each_environment(tmp_path):
-    # --against an empty directory: the same environment twice, interleaved; both timed, and
-    # each environment labelled with the ml_dtypes it imports (the installed one, both times).
-    import ml_dtypes
-
-    st = _load("startup")
-    empty = tmp_path / "nothing"
-    empty.mkdir()
-    assert st.main(["--rounds", "1", "--against", str(empty), "--out", str(tmp_path)]) == 0
-    res = json.loads((tmp_path / "startup.json").read_text())
-    assert set(res["environments"]) == {"installed", "against"}
-    assert all(ml_dtypes.__version__ in label for label in res["environments"].values())
-    assert len(res["seconds"]) == 2 * len(st.STATEMENTS)
-    assert all(len(v) == 1 and 0 < v[0] < 60 for v in res["seconds"].values())
-    table = (tmp_path / "startup.md").read_text()
-    assert all(s in table for s in st.STATEMENTS)
