@@ -1,6 +1,6 @@
 """Filter throughput: the NLGA adaptive filter over recorded streams, in filter-steps/s.
 
-    python benchmarks/filter_throughput.py [--quick] [--json FILE] [--out DIR]
+    python -m benchmarks.filter_throughput [--quick] [--repeats N] [--json FILE] [--out DIR]
 
 One filter-step is one sample of one stream. The library's batch path
 ``jaxftc.adaptive_filter.run_batch`` (time-major ``(n_samples, batch)`` inputs) and
@@ -9,14 +9,13 @@ CPU device and sharded over all of them, against ``baselines.numpy_filter_run`` 
 discretisation vectorised over the batch with NumPy) and ``baselines.python_filter_run`` (a
 per-sample loop on Python floats), on the same input in the same run, for batch sizes 1 to
 65,536 in float32 and float64. The estimates of every implementation are checked equal to
-NumPy's (tolerance per dtype, in the table). The headline line names the implementation, batch,
-device count and XLA flags of the best float32 rate, against ``GOAL_RATE`` (PASS/FAIL).
+NumPy's (tolerance per dtype, in the table).
 
 The streams are what the filter sees in the closed loop: ``y``, ``M1``, ``M2`` of a jaxftc
 rollout of the default scenario, plus independent measurement noise per stream.
 
-Each dtype runs in its own interpreter (x64 off for float32) with as many XLA CPU devices as
-logical cores, once per XLA mode of ``_common.XLA_MODES`` and once more as ``huge-pages``
+Each dtype runs in its own worker process (x64 off for float32) with as many XLA CPU devices as
+logical cores, once per XLA mode of ``harness.XLA_MODES`` and once more as ``huge-pages``
 (``commands``' flags, and ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` so that glibc's malloc
 backs large arrays with transparent huge pages: the 64 MiB streams and outputs here are
 otherwise faulted in 4 KiB pages at every call). Writes ``filter_throughput.{md,json,png}``
@@ -32,14 +31,43 @@ import time
 from functools import partial
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks import harness as h
 
-import _common as cm  # noqa: E402
-
-GOAL_RATE = 300e6  # filter-steps/s, float32 (issue 12)
-GOAL_RATIO = 5.0  # JAX / NumPy at equal batch and dtype
 SAMPLE_TIME = 1e-3
 TOLERANCE = {"float64": 1e-9, "float32": 2e-3}  # max |dF_hat| / (1 + max |F_hat|)
+DTYPES = ("float32", "float64")
+# glibc (>= 2.35) backs the memory its malloc maps with transparent huge pages (the kernel's THP
+# mode must be `madvise` or `always`): a process setting, made when the process starts. Each
+# call's fresh 64 MiB output is then faulted in 2 MiB pages instead of 4 KiB ones.
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+MODES = (*h.XLA_MODES, "huge-pages")
+HUGE_PAGES_NOTE = (
+    "`huge-pages`: `commands`' flags and `GLIBC_TUNABLES=" + HUGE_PAGES_TUNABLE + "` (glibc's "
+    "malloc backs the memory it maps with transparent huge pages), a setting made when the "
+    "process starts, for streams of tens of MB."
+)
+
+
+def mode_env(mode: str, devices: int) -> dict[str, str]:
+    """The worker environment of one of :data:`MODES`."""
+    if mode == "huge-pages":
+        return h.worker_env("commands", devices, append={"GLIBC_TUNABLES": HUGE_PAGES_TUNABLE})
+    return h.worker_env(mode, devices)
+
+
+def huge_pages_in_use() -> dict:
+    """This process's ``GLIBC_TUNABLES``, the kernel's THP mode and how much of its anonymous
+    memory is in huge pages now (``anon_huge_pages_kib``; Linux only), as evidence of what a
+    worker ran with."""
+    out = {"glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    try:
+        out["thp_enabled"] = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text().strip()
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines():
+            if line.startswith("AnonHugePages:"):
+                out["anon_huge_pages_kib"] = int(line.split()[1])
+    except OSError:  # not Linux, or no THP
+        pass
+    return out
 
 
 def batches(quick: bool) -> list[int]:
@@ -76,17 +104,43 @@ def _prefix_run(run, params, streams, k: int):
     return run(params, *(a[:k] for a in streams), SAMPLE_TIME)
 
 
+def _unroll_profile(params, dtype: str, batch: int, n: int, one, repeats: int) -> dict:
+    """Rates of the filter's scan with ``unroll`` 1, 2 and 4 at ``batch``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxftc import adaptive_filter as af
+
+    y, m1, m2 = (jax.device_put(a, one) for a in _streams(dtype, n, batch))
+
+    def run_unrolled(y, m1, m2, unroll):
+        coeffs = af.discretize(params, jnp.asarray(SAMPLE_TIME, y.dtype))
+        s0 = jax.tree.map(lambda a: jnp.broadcast_to(a, y.shape[1:]), af.init(params))
+
+        def step(s, inp):
+            return af.update(s, *inp, coeffs), af.friction_estimate(s)
+
+        return jax.lax.scan(step, s0, (y, m1, m2), unroll=unroll)[1]
+
+    fns = {}
+    for u in (1, 2, 4):
+        f, _ = h.compile_jax(partial(run_unrolled, unroll=u), y, m1, m2)
+        fns[str(u)] = partial(f, y, m1, m2)
+    return {k: n * batch / h.median(v) for k, v in h.interleaved(fns, repeats).items()}
+
+
 def worker(spec: dict) -> dict:
-    dtype = spec["dtype"]
+    """One dtype in this process's XLA mode: every batch, and (``profile``) the unroll sweep."""
     import jax
 
+    dtype = spec["dtype"]
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    import baselines as bl
     import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+    from benchmarks import baselines as bl
     from jaxftc import adaptive_filter as af
 
     quick, repeats = spec["quick"], spec["repeats"]
@@ -118,94 +172,81 @@ def worker(spec: dict) -> dict:
         n = int(min(2**20, max(256, target // batch)))
         y, m1, m2 = _streams(dtype, n, batch)
         args1 = [jax.device_put(a, one) for a in (y, m1, m2)]
-        f1, compile1 = cm.compile_jax(vmapped, *args1)
-        ff1, compile_fast = cm.compile_jax(fast, *args1)
-        fns = {
-            "jax_1": lambda f1=f1, a=args1: f1(*a),
-            "fast_1": lambda f=ff1, a=args1: f(*a),
-        }
+        f1, compile1 = h.compile_jax(vmapped, *args1)
+        ff1, compile_fast = h.compile_jax(fast, *args1)
+        fns = {"jax_1": partial(f1, *args1), "fast_1": partial(ff1, *args1)}
         compile_n = None
         if len(devices) > 1 and batch % len(devices) == 0:
             args_n = [jax.device_put(a, shard) for a in (y, m1, m2)]
-            fn_, compile_n = cm.compile_jax(sharded, *args_n)
-            fns["jax_n"] = lambda f=fn_, a=args_n: f(*a)
-            ffn, _ = cm.compile_jax(fast, *args_n)
-            fns["fast_n"] = lambda f=ffn, a=args_n: f(*a)
+            fn_, compile_n = h.compile_jax(sharded, *args_n)
+            ffn, _ = h.compile_jax(fast, *args_n)
+            fns["jax_n"] = partial(fn_, *args_n)
+            fns["fast_n"] = partial(ffn, *args_n)
         numpy_k = partial(_prefix_run, bl.numpy_filter_run, params, (y, m1, m2))
-        n_np = cm.calibrate(numpy_k, 32, budget, n)
+        n_np = h.calibrate(numpy_k, 32, budget, n)
         fns["numpy"] = partial(numpy_k, n_np)
         n_py = 0
         if batch == 1 and dtype == "float64":
             python_k = partial(
                 _prefix_run, bl.python_filter_run, params, (y[:, 0], m1[:, 0], m2[:, 0])
             )
-            n_py = cm.calibrate(python_k, 256, budget, n)
+            n_py = h.calibrate(python_k, 256, budget, n)
             fns["python"] = partial(python_k, n_py)
-        times = cm.interleaved(fns, repeats)
+        times = h.interleaved(fns, repeats)
         steps = {k: n * batch for k in ("jax_1", "jax_n", "fast_1", "fast_n")}
-        steps.update(numpy=n_np * batch, python=n_py)
-        rate = {k: steps[k] / cm.median(v) for k, v in times.items()}
-        per_round = {k: [steps[k] / t for t in v] for k, v in times.items()}
-        ratio = {
-            k: cm.median([a / b for a, b in zip(per_round[k], per_round["numpy"], strict=True)])
-            for k in ("jax_1", "jax_n", "fast_1", "fast_n")
-            if k in per_round
-        }
+        rate, ratio = h.rates(times, {**steps, "numpy": n_np * batch, "python": n_py}, "numpy")
         # Equality of the estimates, on the samples every implementation ran.
         est = np.asarray(fns["jax_1"]())
         ref = numpy_k(n_np)
         scale = 1.0 + float(np.max(np.abs(est[:n_np])))
         err_np = float(np.max(np.abs(est[:n_np].astype(np.float64) - ref))) / scale
-        err_py = None
+        err_py = err_shard = err_fast_shard = None
         if n_py:
-            py = np.asarray(python_k(n_py))
-            err_py = float(np.max(np.abs(est[:n_py, 0] - py))) / scale
-        err_shard = None
+            err_py = float(np.max(np.abs(est[:n_py, 0] - np.asarray(python_k(n_py))))) / scale
         if "jax_n" in fns:
             err_shard = float(np.max(np.abs(np.asarray(fns["jax_n"]()) - est)))
         fast_est = np.asarray(fns["fast_1"]())
         err_fast = float(np.max(np.abs(fast_est[:n_np].astype(np.float64) - ref))) / scale
-        err_fast_vmap = float(np.max(np.abs(fast_est - est))) / scale
-        err_fast_shard = None
         if "fast_n" in fns:
             err_fast_shard = float(np.max(np.abs(np.asarray(fns["fast_n"]()) - fast_est)))
-        row = dict(
-            dtype=dtype,
-            batch=batch,
-            n_samples=n,
-            n_samples_numpy=n_np,
-            n_samples_python=n_py,
-            rate_jax_1=rate["jax_1"],
-            rate_jax_n=rate.get("jax_n"),
-            rate_fast_1=rate["fast_1"],
-            rate_fast_n=rate.get("fast_n"),
-            rate_numpy=rate["numpy"],
-            rate_python=rate.get("python"),
-            ratio_jax_1_numpy=ratio["jax_1"],
-            ratio_jax_n_numpy=ratio.get("jax_n"),
-            ratio_fast_1_numpy=ratio["fast_1"],
-            ratio_fast_n_numpy=ratio.get("fast_n"),
-            compile_s_1=compile1,
-            compile_s_n=compile_n,
-            compile_s_fast=compile_fast,
-            error_numpy=err_np,
-            error_python=err_py,
-            error_sharded=err_shard,
-            error_fast_numpy=err_fast,
-            error_fast_vmap=err_fast_vmap,
-            error_fast_sharded=err_fast_shard,
-            tolerance=TOLERANCE[dtype],
-            equal=bool(
-                err_np <= TOLERANCE[dtype]
-                and err_fast <= TOLERANCE[dtype]
-                and (err_py is None or err_py <= 1e-12)
-                and (err_shard is None or err_shard == 0.0)
-                and (err_fast_shard is None or err_fast_shard == 0.0)
-            ),
-            times=times,
+        rows.append(
+            dict(
+                dtype=dtype,
+                batch=batch,
+                n_samples=n,
+                n_samples_numpy=n_np,
+                n_samples_python=n_py,
+                rate_jax_1=rate["jax_1"],
+                rate_jax_n=rate.get("jax_n"),
+                rate_fast_1=rate["fast_1"],
+                rate_fast_n=rate.get("fast_n"),
+                rate_numpy=rate["numpy"],
+                rate_python=rate.get("python"),
+                ratio_jax_1_numpy=ratio["jax_1"],
+                ratio_jax_n_numpy=ratio.get("jax_n"),
+                ratio_fast_1_numpy=ratio["fast_1"],
+                ratio_fast_n_numpy=ratio.get("fast_n"),
+                compile_s_1=compile1,
+                compile_s_n=compile_n,
+                compile_s_fast=compile_fast,
+                error_numpy=err_np,
+                error_python=err_py,
+                error_sharded=err_shard,
+                error_fast_numpy=err_fast,
+                error_fast_vmap=float(np.max(np.abs(fast_est - est))) / scale,
+                error_fast_sharded=err_fast_shard,
+                tolerance=TOLERANCE[dtype],
+                equal=bool(
+                    err_np <= TOLERANCE[dtype]
+                    and err_fast <= TOLERANCE[dtype]
+                    and (err_py is None or err_py <= 1e-12)
+                    and (err_shard is None or err_shard == 0.0)
+                    and (err_fast_shard is None or err_fast_shard == 0.0)
+                ),
+                times=times,
+            )
         )
-        rows.append(row)
-        cm.log(
+        h.log(
             f"[filter {dtype}] B={batch:6d} n={n:7d}: run_batch {rate['fast_1'] / 1e6:8.1f} M/s"
             f" (all devices {(rate.get('fast_n') or float('nan')) / 1e6:8.1f}),"
             f" vmap(run) {rate['jax_1'] / 1e6:8.1f} M/s"
@@ -214,154 +255,117 @@ def worker(spec: dict) -> dict:
             f" err {err_fast:.1e} (vmap(run) {err_np:.1e})"
         )
         if batch == max(spec["batches"]) or batch == 1:
-            ops = cm.loop_body_ops(f1.as_text())
-            profile[f"fusions_per_iteration_B{batch}"] = ops["fusion"]
-            profile[f"copies_per_iteration_B{batch}"] = ops["copy"]
-            ops = cm.loop_body_ops(ff1.as_text())
-            profile[f"fast_fusions_per_iteration_B{batch}"] = ops["fusion"]
-            profile[f"fast_copies_per_iteration_B{batch}"] = ops["copy"]
+            for prefix, compiled in (("", f1), ("fast_", ff1)):
+                ops = h.loop_body_ops(compiled.as_text())
+                profile[f"{prefix}fusions_per_iteration_B{batch}"] = ops["fusion"]
+                profile[f"{prefix}copies_per_iteration_B{batch}"] = ops["copy"]
         del y, m1, m2, args1, fns
-
-    profile["huge_pages"] = cm.huge_pages_in_use()
-    if not spec.get("profile", True):
-        return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
-    # Profile: cost of one scan iteration (from B = 1) and the effect of unrolling the scan.
-    best = max(rows, key=lambda r: r["rate_jax_1"])
-    profile["scan_iteration_ns_B1"] = next(
-        (1e9 / r["rate_jax_1"] for r in rows if r["batch"] == 1), None
-    )
-    profile["best_batch_1_device"] = best["batch"]
-    unroll = {}
-    b = best["batch"]
-    n = int(min(2**20, max(256, target // b)))
-    y, m1, m2 = (jax.device_put(a, one) for a in _streams(dtype, n, b))
-
-    def run_unrolled(y, m1, m2, unroll):
-        coeffs = af.discretize(params, jnp.asarray(SAMPLE_TIME, y.dtype))
-        s0 = jax.tree.map(lambda a: jnp.broadcast_to(a, y.shape[1:]), af.init(params))
-
-        def step(s, inp):
-            return af.update(s, *inp, coeffs), af.friction_estimate(s)
-
-        return jax.lax.scan(step, s0, (y, m1, m2), unroll=unroll)[1]
-
-    for u in (1, 2, 4):
-        f, _ = cm.compile_jax(partial(run_unrolled, unroll=u), y, m1, m2)
-        unroll[str(u)] = partial(f, y, m1, m2)
-    times = cm.interleaved(unroll, repeats)
-    profile["unroll_rate_at_best_batch"] = {k: n * b / cm.median(v) for k, v in times.items()}
-    return dict(rows=rows, profile=profile, provenance=cm.provenance(dtype))
-
-
-MODES = (*cm.XLA_MODES, "huge-pages")
+    profile["huge_pages"] = huge_pages_in_use()
+    if spec["profile"]:
+        best = max(rows, key=lambda r: r["rate_jax_1"])
+        profile["scan_iteration_ns_B1"] = next(
+            (1e9 / r["rate_jax_1"] for r in rows if r["batch"] == 1), None
+        )
+        profile["best_batch_1_device"] = b = best["batch"]
+        n = int(min(2**20, max(256, target // b)))
+        profile["unroll_rate_at_best_batch"] = _unroll_profile(params, dtype, b, n, one, repeats)
+    return dict(rows=rows, profile=profile, provenance=h.provenance(dtype))
 
 
 def main(argv=None) -> int:
-    args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
+    p = h.parser(__doc__.splitlines()[0], "batches 1, 256, 4096, 65536 over shorter streams")
+    args = h.parse(p, argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
-    repeats = args.repeats or (3 if args.quick else 5)
     ncores = os.cpu_count() or 1
     results = {}
     t0 = time.perf_counter()
     for mode in MODES:
-        for dtype in ("float32", "float64"):
+        for dtype in DTYPES:
+            h.log(f"== filter {dtype}, XLA {mode}")
             spec = dict(
                 dtype=dtype,
                 batches=batches(args.quick),
                 quick=args.quick,
-                repeats=repeats,
+                repeats=args.repeats,
                 profile=mode == "default",
             )
-            cm.log(f"== filter {dtype}, XLA {mode}")
-            res = cm.run_worker(
-                Path(__file__), spec, cm.xla_env(mode, ncores), pin=mode in cm.PINNED_MODES
+            res = h.run_worker(
+                "filter_throughput", spec, mode_env(mode, ncores), pin=mode in h.PINNED_MODES
             )
             for r in res["rows"]:
                 r["xla"] = mode
             results[dtype, mode] = res
-    rows = [r for res in results.values() for r in res["rows"]]
-
-    def rows_of(dtype, mode):
-        return results[dtype, mode]["rows"]
-
     prov = results["float32", "default"]["provenance"]
     prov["load_average_end"] = os.getloadavg()
-    prov["xla_modes"] = cm.XLA_MODES
+    prov["xla_modes"] = h.XLA_MODES
+    rows = [r for res in results.values() for r in res["rows"]]
+    payload = dict(
+        benchmark="filter_throughput",
+        quick=args.quick,
+        repeats=args.repeats,
+        provenance=prov,
+        rows=rows,
+        profile={f"{d}/{m}": v["profile"] for (d, m), v in results.items()},
+        estimates_equal=all(r["equal"] for r in rows),
+        wall_s=time.perf_counter() - t0,
+    )
+    h.write_outputs(args, "filter_throughput", *report(payload))
+    return 0
+
+
+def _best(r: dict) -> float:
+    """The library's fast path (``run_batch``) at its better device count."""
+    return max(r["rate_fast_1"], r["rate_fast_n"] or 0.0)
+
+
+def report(payload: dict):
+    """``(markdown, payload, figure)`` of a result."""
+    prov, rows = payload["provenance"], payload["rows"]
+    modes = list(dict.fromkeys(r["xla"] for r in rows))
     ndev = len(prov["devices"])
 
-    def best(r):
-        """The library's fast path (``run_batch``) at its better device count."""
-        return max(r["rate_fast_1"], r["rate_fast_n"] or 0.0)
+    def rows_of(dtype, mode):
+        return [r for r in rows if r["dtype"] == dtype and r["xla"] == mode]
 
     def where(r):
-        ndev_r = ndev if (r["rate_fast_n"] or 0.0) > r["rate_fast_1"] else 1
-        return f"at B = {r['batch']}, {ndev_r} device{'s' if ndev_r > 1 else ''}"
+        n = ndev if (r["rate_fast_n"] or 0.0) > r["rate_fast_1"] else 1
+        return f"at B = {r['batch']}, {n} device{'s' if n > 1 else ''}"
 
-    goals = []
-    for mode in MODES:
-        f32 = results["float32", mode]["rows"]
-        top = max(f32, key=best)
-        goals.append(
-            cm.goal(
-                f"float32 filter throughput, run_batch (best batch and device count; XLA {mode})",
-                best(top) / 1e6,
-                GOAL_RATE / 1e6,
-                " M steps/s",
-                where(top),
-            )
-        )
-    for mode in MODES:
-        for dtype in ("float32", "float64"):
-            goals.append(
-                cm.ratio_goal(
-                    f"{dtype} run_batch / NumPy at equal batch",
-                    [
-                        dict(r, ratio_jax_1_numpy=r["ratio_fast_1_numpy"])
-                        for r in rows_of(dtype, mode)
-                    ],
-                    GOAL_RATIO,
-                    mode,
-                )
-            )
-    all_equal = all(r["equal"] for r in rows)
-    f32_rows = [r for r in rows if r["dtype"] == "float32"]
-    head = max(f32_rows, key=best)
-    head_env = cm.xla_env(head["xla"], ncores)
-    head_flags = head_env["XLA_FLAGS"]
-    head_pinned = " (worker pinned to one core)" if head["xla"] in cm.PINNED_MODES else ""
-    if "GLIBC_TUNABLES" in head_env:
-        head_pinned += f", `GLIBC_TUNABLES={head_env['GLIBC_TUNABLES']}`"
+    head = max((r for r in rows if r["dtype"] == "float32"), key=_best)
+    mode = head["xla"]
+    flags = prov["xla_modes"]["commands" if mode == "huge-pages" else mode]
+    setting = {
+        "one-core": " (worker pinned to one core)",
+        "huge-pages": f", `GLIBC_TUNABLES={HUGE_PAGES_TUNABLE}`",
+    }
     headline = (
-        f"Headline: {best(head) / 1e6:.0f} M filter-steps/s in float32 "
-        f"({'PASS' if best(head) >= GOAL_RATE else 'FAIL'} against {GOAL_RATE / 1e6:.0f} M/s): "
-        f"`jaxftc.adaptive_filter.run_batch`, time-major `(n_samples, batch)` inputs, "
-        f"{where(head)}, XLA mode `{head['xla']}`{head_pinned}, "
-        f"`XLA_FLAGS={head_flags}`; vmap(run) in the same run: "
+        f"Fastest in float32: {_best(head) / 1e6:.0f} M filter-steps/s, "
+        f"`jaxftc.adaptive_filter.run_batch` on time-major `(n_samples, batch)` inputs, "
+        f"{where(head)}, XLA mode `{mode}`{setting.get(mode, '')}, `XLA_FLAGS={flags}`; "
+        f"vmap(run) in the same run: "
         f"{max(head['rate_jax_1'], head['rate_jax_n'] or 0.0) / 1e6:.0f} M/s."
     )
-
-    headers = [
-        "XLA",
-        "dtype",
-        "batch",
-        "samples",
-        "run_batch 1 dev (M/s)",
-        f"run_batch {ndev} dev (M/s)",
-        "vmap(run) 1 dev (M/s)",
-        f"vmap(run) {ndev} dev (M/s)",
-        "NumPy (M/s)",
-        "Python (M/s)",
-        "run_batch/NumPy",
-        f"run_batch {ndev} dev/NumPy",
-        "vmap(run)/NumPy",
-        "compile run_batch (s)",
-        "run_batch max rel. err vs NumPy",
-        "vmap(run) max rel. err vs NumPy",
-    ]
-    table = cm.markdown_table(
-        headers,
+    table = h.markdown_table(
+        [
+            "XLA",
+            "dtype",
+            "batch",
+            "samples",
+            "run_batch 1 dev (M/s)",
+            f"run_batch {ndev} dev (M/s)",
+            "vmap(run) 1 dev (M/s)",
+            f"vmap(run) {ndev} dev (M/s)",
+            "NumPy (M/s)",
+            "Python (M/s)",
+            "run_batch/NumPy",
+            f"run_batch {ndev} dev/NumPy",
+            "vmap(run)/NumPy",
+            "compile run_batch (s)",
+            "run_batch max rel. err vs NumPy",
+            "vmap(run) max rel. err vs NumPy",
+        ],
         [
             [
                 r["xla"],
@@ -384,47 +388,44 @@ def main(argv=None) -> int:
             for r in rows
         ],
     )
-    prof_lines = []
-    for dtype in ("float32", "float64"):
-        p = results[dtype, "default"]["profile"]
+    prof = []
+    for dtype in DTYPES:
+        p = payload["profile"][f"{dtype}/default"]
         unroll = ", ".join(
             f"unroll={k}: {v / 1e6:.0f} M/s" for k, v in p["unroll_rate_at_best_batch"].items()
         )
-        prof_lines.append(
+        prof.append(
             f"- {dtype}, default XLA: one scan iteration at B = 1 costs "
-            f"{cm.fmt(p['scan_iteration_ns_B1'])} ns; {p.get('fusions_per_iteration_B1')} fusion "
+            f"{h.fmt(p['scan_iteration_ns_B1'])} ns; {p.get('fusions_per_iteration_B1')} fusion "
             f"kernels and {p.get('copies_per_iteration_B1')} buffer copies per iteration; best "
             f"single-device batch {p['best_batch_1_device']}: {unroll}; run_batch: "
             f"{p.get('fast_fusions_per_iteration_B1')} fusions and "
             f"{p.get('fast_copies_per_iteration_B1')} copies per iteration"
         )
-    for dtype in ("float32", "float64"):
+    for dtype in DTYPES:
         per_iter = {
-            mode: {
-                r["batch"]: 1e9 * r["batch"] / r["rate_fast_1"]
-                for r in results[dtype, mode]["rows"]
-            }
-            for mode in MODES
+            m: {r["batch"]: 1e9 * r["batch"] / r["rate_fast_1"] for r in rows_of(dtype, m)}
+            for m in modes
         }
-        prof_lines.append(
-            cm.per_mode_line(f"{dtype}, ns per run_batch loop iteration (1 device)", per_iter)
+        prof.append(
+            h.per_mode_line(f"{dtype}, ns per run_batch loop iteration (1 device)", per_iter)
         )
-    for dtype in ("float32", "float64"):
-        pages = {m: results[dtype, m]["profile"].get("huge_pages", {}) for m in MODES}
-        prof_lines.append(
+    for dtype in DTYPES:
+        pages = {m: payload["profile"][f"{dtype}/{m}"].get("huge_pages", {}) for m in modes}
+        prof.append(
             f"- {dtype}, anonymous memory in transparent huge pages at the worker's end "
             "(`AnonHugePages`, MiB): "
             + ", ".join(
-                f"{m} {cm.fmt(pages[m].get('anon_huge_pages_kib', float('nan')) / 1024)}"
-                for m in MODES
+                f"{m} {h.fmt(pages[m].get('anon_huge_pages_kib', float('nan')) / 1024)}"
+                for m in modes
             )
-            + f"; kernel THP mode `{pages[MODES[0]].get('thp_enabled', '?')}`"
+            + f"; kernel THP mode `{pages[modes[0]].get('thp_enabled', '?')}`"
         )
     md = "\n".join(
         [
             "# Filter throughput (filter-steps/s)",
             "",
-            f"Machine: {cm.machine_line(prov)}. Devices: {ndev} XLA CPU devices.",
+            f"Machine: {h.machine_line(prov)}. Devices: {ndev} XLA CPU devices.",
             "Ratios are medians of interleaved rounds (robust to load from other work; the load "
             "average is in the machine line).",
             "",
@@ -440,56 +441,36 @@ def main(argv=None) -> int:
             "communication. vmap(run): `vmap` of `jaxftc.adaptive_filter.run` over the streams; "
             f"{ndev} dev: sharded with `shard_map`. NumPy: "
             "`baselines.numpy_filter_run`, vectorised over the batch, one core. Python: per-sample "
-            "loop on floats (float64), B = 1. " + cm.MODES_NOTE + " " + cm.HUGE_PAGES_NOTE,
+            "loop on floats (float64), B = 1. "
+            + h.modes_note(prov["xla_modes"])
+            + " "
+            + HUGE_PAGES_NOTE,
             "",
             f"Estimates of vmap(run) and run_batch equal to NumPy's (and the Python loop's, 1e-12) "
             f"within tolerance {TOLERANCE}, sharded equal to one device bit for bit: "
-            f"{'yes' if all_equal else 'NO'}.",
-            "",
-            "## Goals",
-            "",
-            *[f"- {g['line']}" for g in goals],
+            f"{'yes' if payload['estimates_equal'] else 'NO'}.",
             "",
             "## Profile",
             "",
-            *prof_lines,
+            *prof,
         ]
     )
-    plt = cm.figure()
-    fig, axs = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
-    for ax, dtype in zip(axs, ("float32", "float64"), strict=True):
-        cm.plot_modes(ax, results, dtype, "vmap(run)", ndev)
-        cm.plot_modes(ax, results, dtype, "run_batch", ndev, "rate_fast", "DP", ("C3", "C4"))
-        rs = results[dtype, "default"]["rows"]
+    fig, axs = h.pyplot().subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    for ax, dtype in zip(axs, DTYPES, strict=True):
+        h.plot_modes(ax, rows, dtype, "vmap(run)", ndev)
+        h.plot_modes(ax, rows, dtype, "run_batch", ndev, "rate_fast", "DP", ("C3", "C4"))
+        rs = rows_of(dtype, "default")
         ax.plot(
             [r["batch"] for r in rs], [r["rate_numpy"] for r in rs], "^-", c="C1", label="NumPy"
         )
         py = [(r["batch"], r["rate_python"]) for r in rs if r["rate_python"]]
         if py:
             ax.plot(*zip(*py, strict=True), "kx", ms=9, label="pure Python")
-        if dtype == "float32":
-            ax.axhline(GOAL_RATE, c="r", lw=0.8, ls=":", label=f"goal {GOAL_RATE / 1e6:.0f} M/s")
         ax.set(xscale="log", yscale="log", xlabel="batch (streams)", title=f"filter, {dtype}")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     axs[0].set_ylabel("filter-steps/s")
-    payload = dict(
-        benchmark="filter_throughput",
-        quick=args.quick,
-        repeats=repeats,
-        provenance=prov,
-        rows=rows,
-        profile={f"{d}/{m}": v["profile"] for (d, m), v in results.items()},
-        goals=goals,
-        headline=headline,
-        estimates_equal=all_equal,
-        wall_s=time.perf_counter() - t0,
-    )
-    for p in cm.write_outputs(args.out, "filter_throughput", md, payload, args.json, fig):
-        cm.log(f"wrote {p}")
-    print(md)
-    cm.log(headline)
-    return 0
+    return md, payload, fig
 
 
 if __name__ == "__main__":

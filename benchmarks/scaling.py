@@ -1,12 +1,12 @@
 """Scaling of the jaxftc rollout: cost against horizon and batch size, and gradient memory with
 and without rematerialisation.
 
-    python benchmarks/scaling.py [--quick] [--json FILE] [--out DIR]
+    python -m benchmarks.scaling [--quick] [--repeats N] [--json FILE] [--out DIR]
 
 1. Horizon: ``vmap(rollout_metrics)`` at a fixed batch, horizon doubled from 500 steps; time per
    call and the compiled executable's temporary memory (``memory_analysis()``).
 2. Batch: the same at a fixed horizon, batch from 1 to 4096, with the default XLA flags and
-   with the scan compiled into one kernel (``_common.FUSED_LOOP_FLAG``).
+   with the scan compiled into one kernel (``harness.FUSED_LOOP_FLAG``).
    For both, the log-log slope of cost against size is fitted (1 = linear) over the upper half
    of the sizes and locally between neighbours, so that the table says where it is not linear.
 3. Gradient memory: ``jax.grad`` of the mean friction-estimate RMSE with respect to
@@ -16,8 +16,9 @@ and without rematerialisation.
    peak resident set while a fresh process runs it (after compilation), next to the same for the
    forward pass. The two gradients are checked equal.
 
-float32, one XLA CPU device, every process pinned to one core. Writes ``scaling.{md,json,png}``
-under ``--out``.
+float32, one XLA CPU device, every measurement in a worker process pinned to one core (XLA:CPU's
+concurrent execution of a step's small kernels would otherwise make the cost erratic in the
+batch). Writes ``scaling.{md,json,png}`` under ``--out``.
 """
 
 from __future__ import annotations
@@ -30,9 +31,7 @@ import time
 from functools import partial
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _common as cm  # noqa: E402
+from benchmarks import harness as h
 
 DTYPE = "float32"
 SMOOTHING = 1e-3
@@ -91,8 +90,8 @@ def _status_kb(field: str) -> int | None:
 
 
 def _reset_peak_rss() -> int:
-    """Reset the peak resident set (Linux ``clear_refs``) and return the current one, bytes;
-    so that the peak read after a call is the call's own (not the compiler's)."""
+    """Reset the peak resident set (Linux ``clear_refs``) and return the current one, bytes,
+    so that the peak read after a call is the call's own, not the compiler's."""
     try:
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:
@@ -109,8 +108,8 @@ def _peak_rss_bytes() -> int:
 
 
 def slopes(sizes, costs) -> dict:
-    """Log-log slope of cost against size: least squares over the upper half, and between
-    neighbours."""
+    """Log-log slope of cost against size: least squares over the upper half of the sizes
+    (``upper_half``), and between neighbours (``local``)."""
     xs = [math.log(s) for s in sizes]
     ys = [math.log(c) for c in costs]
     half = max(2, len(xs) // 2)
@@ -124,6 +123,8 @@ def slopes(sizes, costs) -> dict:
 
 
 def sweep(kind: str, sizes, fixed: int, repeats: int) -> list[dict]:
+    """Time and memory of the forward pass at each horizon (``kind="horizon"``, batch
+    ``fixed``) or batch (horizon ``fixed``)."""
     import jax
 
     rows = []
@@ -131,9 +132,8 @@ def sweep(kind: str, sizes, fixed: int, repeats: int) -> list[dict]:
         n, b = (s, fixed) if kind == "horizon" else (fixed, s)
         loop = _loop(n)
         keys = jax.random.split(jax.random.key(0), b)
-        f, comp = cm.compile_jax(_forward, loop, keys)
-        t = cm.interleaved({"f": partial(f, loop, keys)}, repeats)["f"]
-        sec = cm.median(t)
+        f, comp = h.compile_jax(_forward, loop, keys)
+        sec = h.median(h.interleaved({"f": partial(f, loop, keys)}, repeats)["f"])
         rows.append(
             dict(
                 kind=kind,
@@ -145,54 +145,48 @@ def sweep(kind: str, sizes, fixed: int, repeats: int) -> list[dict]:
                 **_memory(f),
             )
         )
-        r = rows[-1]
-        cm.log(
+        h.log(
             f"[{kind}] n={n:6d} B={b:5d}: {sec * 1e3:8.2f} ms, "
-            f"{r['ns_per_run_step']:.0f} ns/run-step, temp {r['temp_bytes'] / 1e6:.1f} MB"
+            f"{rows[-1]['ns_per_run_step']:.0f} ns/run-step, "
+            f"temp {rows[-1]['temp_bytes'] / 1e6:.1f} MB"
         )
     return rows
 
 
 def grad_worker(n: int, batch: int, remat: bool | None) -> dict:
-    """One gradient compile+run in this (fresh) process; ``remat=None``: forward only."""
+    """One gradient compile and run in this (fresh) process; ``remat=None``: forward only."""
     import jax
 
     loop = _loop(n, SMOOTHING)
     keys = jax.random.split(jax.random.key(0), batch)
     beta = loop.params.filter.forgetting_factor
     if remat is None:
-        f, comp = cm.compile_jax(_forward, loop, keys)
+        f, comp = h.compile_jax(_forward, loop, keys)
         rss0 = _reset_peak_rss()
         t0 = time.perf_counter()
-        cm.block(f(loop, keys))
+        h.block(f(loop, keys))
         sec = time.perf_counter() - t0
         return dict(rss=_peak_rss_bytes() - rss0, seconds=sec, compile_s=comp, **_memory(f))
-    g = jax.grad(_loss)
-    f, comp = cm.compile_jax(partial(g, remat=remat), beta, loop, keys)
+    f, comp = h.compile_jax(partial(jax.grad(_loss), remat=remat), beta, loop, keys)
     rss0 = _reset_peak_rss()
     t0 = time.perf_counter()
-    val = float(cm.block(f(beta, loop, keys)))
+    val = float(h.block(f(beta, loop, keys)))
     sec = time.perf_counter() - t0
     return dict(rss=_peak_rss_bytes() - rss0, seconds=sec, compile_s=comp, grad=val, **_memory(f))
 
 
-def main(argv=None) -> int:
-    args = cm.parser(__doc__.splitlines()[0]).parse_args(argv)
-    if args.worker:
-        spec = json.loads(args.worker)
-        if spec.get("sweep"):
-            out = sweep(spec["sweep"], spec["sizes"], spec["fixed"], spec["repeats"])
-        else:
-            out = grad_worker(spec["n"], spec["batch"], spec["remat"])
-        print(json.dumps(out))
-        return 0
-    # One core, as the one-core mode of the throughput benchmarks: XLA:CPU's concurrent
-    # execution of a step's small kernels would otherwise make the cost erratic in the batch.
-    cpu = cm.pin_to_one_core()
-    import jax  # noqa: F401  (one device, x64 off: float32)
+def worker(spec: dict):
+    if spec.get("sweep"):
+        rows = sweep(spec["sweep"], spec["sizes"], spec["fixed"], spec["repeats"])
+        return dict(rows=rows, provenance=h.provenance(DTYPE))
+    return grad_worker(spec["n"], spec["batch"], spec["remat"])
 
-    repeats = args.repeats or (3 if args.quick else 5)
-    t0 = time.perf_counter()
+
+def main(argv=None) -> int:
+    args = h.parse(h.parser(__doc__.splitlines()[0], "fewer, shorter horizons and batches"), argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
     if args.quick:
         horizons, b_fixed = [500, 1000, 2000, 4000], 16
         batch_sizes, n_fixed = [1, 16, 256], 500
@@ -201,64 +195,91 @@ def main(argv=None) -> int:
         horizons, b_fixed = [500, 1000, 2000, 4000, 8000, 16000], 64
         batch_sizes, n_fixed = [4**k for k in range(7)], 1000
         grad_horizons, grad_batch = [500, 1000, 2000, 4000, 8000], 64
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    hz = sweep("horizon", horizons, b_fixed, repeats)
-    bt = sweep("batch", batch_sizes, n_fixed, repeats)
-    hz_slope = slopes(horizons, [r["seconds"] for r in hz])
-    bt_slope = slopes(batch_sizes, [r["seconds"] for r in bt])
-    cm.log("== batch sweep with the scan compiled into one kernel (fused-loop)")
-    bt_fused = cm.run_worker(
-        Path(__file__),
-        dict(sweep="batch", sizes=batch_sizes, fixed=n_fixed, repeats=repeats),
-        cm.xla_env("fused-loop", 1),
-        pin=True,
-    )
-    bt_fused_slope = slopes(batch_sizes, [r["seconds"] for r in bt_fused])
-    mem_slope = slopes(horizons, [max(r["temp_bytes"], 1) for r in hz])
-    per_step_fwd = (hz[-1]["temp_bytes"] - hz[0]["temp_bytes"]) / (
-        (horizons[-1] - horizons[0]) * b_fixed
-    )
+    t0 = time.perf_counter()
+    one_core = h.worker_env("one-core", 1)
 
+    def run(spec, env=one_core):
+        return h.run_worker("scaling", spec, env, pin=True)
+
+    res = run(dict(sweep="horizon", sizes=horizons, fixed=b_fixed, repeats=args.repeats))
+    prov, hz = res["provenance"], res["rows"]
+    bt = run(dict(sweep="batch", sizes=batch_sizes, fixed=n_fixed, repeats=args.repeats))["rows"]
+    h.log("== batch sweep with the scan compiled into one kernel (fused-loop)")
+    bt_fused = run(
+        dict(sweep="batch", sizes=batch_sizes, fixed=n_fixed, repeats=args.repeats),
+        h.worker_env("fused-loop", 1),
+    )["rows"]
     grads = []
     for n in grad_horizons:
-        base = cm.run_worker(Path(__file__), dict(n=n, batch=grad_batch, remat=None), env, pin=True)
-        row = dict(n_steps=n, batch=grad_batch, forward=base)
-        for remat in (False, True):
-            r = cm.run_worker(
-                Path(__file__), dict(n=n, batch=grad_batch, remat=remat), env, pin=True
-            )
-            row["remat" if remat else "plain"] = r
+        row = dict(n_steps=n, batch=grad_batch)
+        for name, remat in (("forward", None), ("plain", False), ("remat", True)):
+            row[name] = run(dict(n=n, batch=grad_batch, remat=remat))
         row["grads_equal"] = bool(
             abs(row["plain"]["grad"] - row["remat"]["grad"])
             <= 1e-4 * (1.0 + abs(row["plain"]["grad"]))
         )
         grads.append(row)
-        cm.log(
+        h.log(
             f"[grad] n={n}: temp plain {row['plain']['temp_bytes'] / 1e6:.1f} MB, remat "
             f"{row['remat']['temp_bytes'] / 1e6:.1f} MB; peak RSS growth plain "
             f"{row['plain']['rss'] / 1e6:.0f} MB, remat {row['remat']['rss'] / 1e6:.0f} MB, "
             f"forward {row['forward']['rss'] / 1e6:.0f} MB; grad {row['plain']['grad']:.6g} "
             f"/ {row['remat']['grad']:.6g}"
         )
-    gslope = {
-        k: slopes(grad_horizons, [max(r[k]["temp_bytes"], 1) for r in grads])
-        for k in ("plain", "remat")
-    }
     per_step = {
         k: (grads[-1][k]["temp_bytes"] - grads[0][k]["temp_bytes"])
         / ((grad_horizons[-1] - grad_horizons[0]) * grad_batch)
         for k in ("plain", "remat")
     }
-    prov = cm.provenance(DTYPE)
+    payload = dict(
+        benchmark="scaling",
+        quick=args.quick,
+        repeats=args.repeats,
+        provenance=prov,
+        horizon=hz,
+        batch=bt,
+        batch_fused_loop=bt_fused,
+        slopes=dict(
+            horizon=slopes(horizons, [r["seconds"] for r in hz]),
+            batch=slopes(batch_sizes, [r["seconds"] for r in bt]),
+            batch_fused_loop=slopes(batch_sizes, [r["seconds"] for r in bt_fused]),
+            forward_memory=slopes(horizons, [max(r["temp_bytes"], 1) for r in hz]),
+            grad={
+                k: slopes(grad_horizons, [max(r[k]["temp_bytes"], 1) for r in grads])
+                for k in ("plain", "remat")
+            },
+        ),
+        forward_bytes_per_run_step=(hz[-1]["temp_bytes"] - hz[0]["temp_bytes"])
+        / ((horizons[-1] - horizons[0]) * b_fixed),
+        gradient=grads,
+        gradient_bytes_per_run_step=per_step,
+        wall_s=time.perf_counter() - t0,
+    )
+    h.write_outputs(args, "scaling", *report(payload))
+    return 0
+
+
+def report(payload: dict):
+    """``(markdown, payload, figure)`` of a result."""
+    hz, bt, bt_fused = payload["horizon"], payload["batch"], payload["batch_fused_loop"]
+    grads, sl = payload["gradient"], payload["slopes"]
+    horizons, b_fixed = [r["n_steps"] for r in hz], hz[0]["batch"]
+    batch_sizes, n_fixed = [r["batch"] for r in bt], bt[0]["n_steps"]
+    grad_horizons = [r["n_steps"] for r in grads]
+    per_step_fwd, per_step = (
+        payload["forward_bytes_per_run_step"],
+        payload["gradient_bytes_per_run_step"],
+    )
 
     def nonlinear(sizes, s):
-        return [
+        bad = [
             f"{sizes[i]}->{sizes[i + 1]}: {v:.2f}"
             for i, v in enumerate(s["local"])
             if not 0.8 <= v <= 1.2
         ]
+        return ", ".join(bad) or "nowhere"
 
-    t1 = cm.markdown_table(
+    t1 = h.markdown_table(
         ["steps/run", "batch", "time (ms)", "ns/run-step", "compile (s)", "temp memory (MB)"],
         [
             [
@@ -272,7 +293,7 @@ def main(argv=None) -> int:
             for r in hz + bt
         ],
     )
-    t2 = cm.markdown_table(
+    t2 = h.markdown_table(
         [
             "steps/run",
             "batch",
@@ -303,60 +324,62 @@ def main(argv=None) -> int:
             for r in grads
         ],
     )
+    mem = sl["forward_memory"]["upper_half"]
+    if mem > 0.5 and per_step_fwd < 16:
+        mem_note = (
+            f" ({per_step_fwd:.1f} B per run-step: the scan's per-step inputs, the sample "
+            "times and indices; the noise is drawn inside the scan)."
+        )
+    elif mem > 0.5:
+        mem_note = (
+            f" (grows with the horizon, {per_step_fwd:.0f} B per run-step: "
+            "`rollout_metrics` holds per-step arrays of the whole run)."
+        )
+    else:
+        mem_note = " (independent of the horizon)."
     md = "\n".join(
         [
             "# Scaling of the rollout",
             "",
-            f"Machine: {cm.machine_line(prov)}. One XLA CPU device, {DTYPE}, every process "
-            f"pinned to one core (CPU {cpu}).",
+            f"Machine: {h.machine_line(payload['provenance'])}. One XLA CPU device, {DTYPE}, "
+            "every process pinned to one core.",
             "Times are medians of repeats (the load average is in the machine line).",
             "",
             "## Cost against horizon and batch",
             "",
             t1,
             "",
-            f"- Horizon (B = {b_fixed}): log-log slope {hz_slope['upper_half']:.2f} over the "
-            f"upper half; not linear (local slope outside 0.8-1.2) at: "
-            f"{', '.join(nonlinear(horizons, hz_slope)) or 'nowhere'}.",
-            f"- Batch (n = {n_fixed}): log-log slope {bt_slope['upper_half']:.2f} over the upper "
-            f"half; not linear at: {', '.join(nonlinear(batch_sizes, bt_slope)) or 'nowhere'} "
+            f"- Horizon (B = {b_fixed}): log-log slope {sl['horizon']['upper_half']:.2f} over the "
+            "upper half; not linear (local slope outside 0.8-1.2) at: "
+            f"{nonlinear(horizons, sl['horizon'])}.",
+            f"- Batch (n = {n_fixed}): log-log slope {sl['batch']['upper_half']:.2f} over the "
+            f"upper half; not linear at: {nonlinear(batch_sizes, sl['batch'])} "
             "(below a few hundred runs a step costs a fixed per-iteration overhead, so cost "
             "grows slower than the batch).",
-            f"- Batch, scan compiled into one kernel (`XLA_FLAGS={cm.FUSED_LOOP_FLAG}`): slope "
-            f"{bt_fused_slope['upper_half']:.2f}; not linear at: "
-            f"{', '.join(nonlinear(batch_sizes, bt_fused_slope)) or 'nowhere'}; ns/run-step "
+            f"- Batch, scan compiled into one kernel (`XLA_FLAGS={h.FUSED_LOOP_FLAG}`): slope "
+            f"{sl['batch_fused_loop']['upper_half']:.2f}; not linear at: "
+            f"{nonlinear(batch_sizes, sl['batch_fused_loop'])}; ns/run-step "
             + ", ".join(
                 f"B={r['batch']}: {r['ns_per_run_step']:.0f} (default {d['ns_per_run_step']:.0f})"
                 for r, d in zip(bt_fused, bt, strict=True)
             )
             + ".",
-            f"- Forward temporary memory against horizon: slope {mem_slope['upper_half']:.2f}"
-            + (
-                f" ({per_step_fwd:.1f} B per run-step: the scan's per-step inputs, the sample "
-                "times and indices; the noise is drawn inside the scan)."
-                if mem_slope["upper_half"] > 0.5 and per_step_fwd < 16
-                else (
-                    f" (grows with the horizon, {per_step_fwd:.0f} B per run-step: "
-                    "`rollout_metrics` holds per-step arrays of the whole run)."
-                    if mem_slope["upper_half"] > 0.5
-                    else " (independent of the horizon)."
-                )
-            ),
+            f"- Forward temporary memory against horizon: slope {mem:.2f}{mem_note}",
             "",
             "## Gradient memory (d mean friction-estimate RMSE / d forgetting factor)",
             "",
             t2,
             "",
-            f"- Temporaries grow with the horizon with slope {gslope['plain']['upper_half']:.2f} "
-            f"without remat ({per_step['plain']:.0f} B per run-step) and "
-            f"{gslope['remat']['upper_half']:.2f} with remat ({per_step['remat']:.0f} B per "
+            "- Temporaries grow with the horizon with slope "
+            f"{sl['grad']['plain']['upper_half']:.2f} without remat ({per_step['plain']:.0f} B "
+            "per run-step) and "
+            f"{sl['grad']['remat']['upper_half']:.2f} with remat ({per_step['remat']:.0f} B per "
             "run-step): rematerialisation keeps the carry per step instead of every "
             "intermediate. Peak RSS growth: the rise of the process's peak resident set during "
             "the call, after compilation (Linux `clear_refs`); it tracks the temporaries.",
         ]
     )
-    plt = cm.figure()
-    fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+    fig, axs = h.pyplot().subplots(1, 3, figsize=(14, 4))
     axs[0].loglog(horizons, [r["seconds"] for r in hz], "o-", label=f"time, B = {b_fixed}")
     axs[0].loglog(
         horizons, [hz[0]["seconds"] * n / horizons[0] for n in horizons], "k:", label="linear"
@@ -372,49 +395,18 @@ def main(argv=None) -> int:
     axs[1].loglog(batch_sizes, [r["seconds"] for r in bt_fused], "s--", label="time, fused-loop")
     axs[1].set(xlabel="batch", ylabel="s per call", title="cost vs batch")
     for k, lab in (("plain", "grad"), ("remat", "grad, remat")):
-        axs[2].loglog(
-            grad_horizons, [r[k]["temp_bytes"] for r in grads], "o-", label=f"{lab}: temp"
-        )
-        axs[2].loglog(
-            grad_horizons,
-            [max(r[k]["rss"], 1) for r in grads],
-            "s--",
-            label=f"{lab}: peak RSS growth",
-        )
-    axs[2].loglog(
-        grad_horizons, [r["forward"]["temp_bytes"] for r in grads], "^-", label="forward: temp"
-    )
+        temp = [r[k]["temp_bytes"] for r in grads]
+        axs[2].loglog(grad_horizons, temp, "o-", label=f"{lab}: temp")
+        rss = [max(r[k]["rss"], 1) for r in grads]
+        axs[2].loglog(grad_horizons, rss, "s--", label=f"{lab}: peak RSS growth")
+    fwd = [r["forward"]["temp_bytes"] for r in grads]
+    axs[2].loglog(grad_horizons, fwd, "^-", label="forward: temp")
     axs[2].set(xlabel="steps per run", ylabel="bytes", title="memory vs horizon")
     for ax in axs:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    payload = dict(
-        benchmark="scaling",
-        quick=args.quick,
-        repeats=repeats,
-        provenance=prov,
-        horizon=hz,
-        batch=bt,
-        batch_fused_loop=bt_fused,
-        slopes=dict(
-            horizon=hz_slope,
-            batch=bt_slope,
-            batch_fused_loop=bt_fused_slope,
-            forward_memory=mem_slope,
-            grad=gslope,
-        ),
-        forward_bytes_per_run_step=per_step_fwd,
-        gradient=grads,
-        gradient_bytes_per_run_step=per_step,
-        wall_s=time.perf_counter() - t0,
-    )
-    for p in cm.write_outputs(args.out, "scaling", md, payload, args.json, fig):
-        cm.log(f"wrote {p}")
-    print(md)
-    return 0
+    return md, payload, fig
 
 
 if __name__ == "__main__":
-    if "--worker" not in sys.argv:
-        cm.set_host_devices(1)
     sys.exit(main())

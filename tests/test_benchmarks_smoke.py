@@ -1,10 +1,10 @@
 """The benchmark baselines (benchmarks/baselines.py) are independent implementations of the
 filter and the closed loop, written from docs/model.md: they must agree with jaxftc on a tiny case.
-That makes them a cross-check of jaxftc as well as a fair speed reference."""
+That makes them a cross-check of jaxftc as well as a fair speed reference. The benchmark
+harness starts its pinned workers as documented, and the committed results are what the kept
+scripts render."""
 
-import importlib
-import sys
-from pathlib import Path
+import json
 
 import jax
 import jax.numpy as jnp
@@ -12,19 +12,9 @@ import numpy as np
 import pytest
 
 import jaxftc
+from benchmarks import baselines as bl
+from benchmarks import harness as h
 from jaxftc import adaptive_filter as af
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name):
-    if str(BENCH) not in sys.path:
-        sys.path.insert(0, str(BENCH))
-    return importlib.import_module(name)
-
-
-bl = _load("baselines")
-cm = _load("_common")
 
 
 def _scenario(n, **extra):
@@ -125,24 +115,72 @@ def test_baseline_rejects_unsupported_loop():
         bl.loop_constants(loop)
 
 
-def test_slopes_and_goal_helpers():
-    sc = _load("scaling")
-    s = sc.slopes([1, 2, 4, 8], [3.0, 6.0, 12.0, 24.0])
+def test_slopes_and_interleaved_ratios():
+    from benchmarks import scaling
+
+    s = scaling.slopes([1, 2, 4, 8], [3.0, 6.0, 12.0, 24.0])
     assert s["upper_half"] == pytest.approx(1.0)
     assert s["local"] == pytest.approx([1.0, 1.0, 1.0])
-    g = cm.goal("x", 4.0, 5.0, "x")
-    assert not g["passed"] and g["line"].startswith("GOAL FAIL")
-    assert cm.paired_ratio([2.0, 4.0, 9.0], [1.0, 1.0, 1.0]) == 4.0
+    # Per-round rates 10/20/50 (a) and 10/10/100 (b), one round faster on both sides:
+    # the ratio is the median of the rounds' ratios (1, 2, 0.5), not the ratio of the medians.
+    times = {"a": [1.0, 0.5, 0.2], "b": [1.0, 1.0, 0.1]}
+    rate, ratio = h.rates(times, {"a": 10, "b": 10}, "b")
+    assert rate == {"a": 20.0, "b": 10.0}
+    assert ratio == {"a": 1.0}
+    assert h.median([3.0, 1.0, 2.0, 10.0]) == 2.5
+
+
+def test_options_quick_output_and_bad_repeats(capsys):
+    p = h.parser("x", "small")
+    args = h.parse(p, ["--quick"])
+    assert args.out == h.QUICK_OUT and args.repeats == 3
+    assert h.parse(p, []).out == h.DEFAULT_OUT
+    with pytest.raises(SystemExit) as e:
+        h.parse(p, ["--repeats", "0"])
+    assert e.value.code == 2
+    assert "--repeats = 0: must be at least 1" in capsys.readouterr().err
 
 
 def test_huge_pages_mode_adds_the_tunable_to_the_commands_flags(monkeypatch):
     # The filter benchmark's huge-pages worker: commands' XLA flags, and glibc's hugetlb tunable
     # appended to the user's own tunables (colon-separated), which it must not drop.
+    from benchmarks import filter_throughput as ft
+
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
-    env = cm.xla_env("huge-pages", 2)
-    assert env["XLA_FLAGS"] == cm.xla_env("commands", 2)["XLA_FLAGS"]
+    env = ft.mode_env("huge-pages", 2)
+    assert env["XLA_FLAGS"] == ft.mode_env("commands", 2)["XLA_FLAGS"]
     assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
     monkeypatch.delenv("GLIBC_TUNABLES")
-    assert cm.xla_env("huge-pages", 2)["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
-    assert "GLIBC_TUNABLES" not in cm.xla_env("commands", 2)
-    assert cm.huge_pages_in_use()["glibc_tunables"] == ""
+    assert ft.mode_env("huge-pages", 2)["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
+    assert "GLIBC_TUNABLES" not in ft.mode_env("commands", 2)
+    assert ft.huge_pages_in_use()["glibc_tunables"] == ""
+    assert h.worker_env("one-core", 8)["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"
+
+
+def test_pinned_worker_runs_the_script_in_a_fresh_process():
+    # `python -m benchmarks.scaling --worker ...` from the repository root, pinned to one CPU
+    # with one XLA device: the sweep's rows and the worker's own provenance come back.
+    res = h.run_worker(
+        "scaling",
+        dict(sweep="horizon", sizes=[20, 40], fixed=2, repeats=1),
+        h.worker_env("one-core", 4),
+        pin=True,
+    )
+    assert [r["n_steps"] for r in res["rows"]] == [20, 40]
+    assert all(r["seconds"] > 0 and r["temp_bytes"] >= 0 for r in res["rows"])
+    prov = res["provenance"]
+    assert prov["cpus_allowed"] == 1 and prov["devices"] == ["cpu:0"]
+    assert "device_count=1" in prov["xla_flags"]
+
+
+@pytest.mark.parametrize(
+    "name", ["closed_loop_throughput", "filter_throughput", "montecarlo_throughput", "scaling"]
+)
+def test_committed_results_are_what_the_scripts_render(name):
+    import importlib
+
+    script = importlib.import_module(f"benchmarks.{name}")
+    payload = json.loads((h.DEFAULT_OUT / f"{name}.json").read_text())
+    assert payload["benchmark"] == name and not payload["quick"]
+    markdown = script.report(payload)[0]
+    assert (h.DEFAULT_OUT / f"{name}.md").read_text() == markdown.rstrip() + "\n"
