@@ -71,7 +71,9 @@ def parser(description: str, quick: str, repeats: bool = True) -> argparse.Argum
         quick: what ``--quick`` runs, for its help.
         repeats: whether the script has ``--repeats`` (timed calls of each function).
     """
-    p = argparse.ArgumentParser(description=description)
+    p = argparse.ArgumentParser(
+        prog=f"python -m benchmarks.{Path(sys.argv[0]).stem}", description=description
+    )
     p.add_argument("--quick", action="store_true", help=quick)
     p.add_argument(
         "--out",

@@ -98,6 +98,8 @@ def main(argv=None) -> int:
     )
     p.add_argument("--max-run-gib", type=float, default=4.0, help="largest case run without remat")
     args = h.parse(p, argv)
+    if not args.max_run_gib > 0:
+        p.error(f"--max-run-gib = {args.max_run_gib}: must be positive")
     if args.worker:
         out = case(*json.loads(args.worker))
         print(json.dumps(dict(case=out, provenance=h.provenance("float64"))))
