@@ -220,8 +220,9 @@ def _cli_markdown(rows: list[dict]) -> list[str]:
         "## The whole command, as a user runs it",
         "",
         f"`{rows[0]['command']}`, exactly as typed (the progress bar on), timed from process "
-        f"start to exit: the default layout {len(cold)} times with an empty compilation cache "
-        "(a user's first run; the other layouts' runs between them), each other layout once "
+        f"start to exit: the default layout {len(cold)} time{'s' * (len(cold) > 1)} with an empty "
+        "compilation cache (a user's first run; the other layouts' runs between them), each "
+        "other layout once "
         "with an empty cache, and the default again with the cache its first run left (a "
         "repeated run). Parts from `run.json`: before = start-up, imports and validation "
         "before the run begins; compile = the chunk program (in the default layout compiled "
