@@ -238,7 +238,7 @@ def _command_and_processes(args, cfg, directory, resume, interrupts, cached) -> 
     local = None
     if processes > 1:
         from . import store
-        from .runner import balanced_chunk, chunk_bounds
+        from .store import balanced_chunk, chunk_bounds
 
         store.claim(directory, cfg, resume)
         # No more processes than chunks left to compute.
@@ -282,6 +282,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes) ->
             raise ScenarioError(
                 f"--coordinator {args.coordinator!r}: jax.distributed.initialize failed ({first})"
             ) from None
+    from .processes import Processes
     from .runner import run
 
     summary = run(
@@ -290,11 +291,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes) ->
         resume=resume,
         progress=not args.no_progress,
         check_interrupt=check_interrupt,
-        others=None if local is None else local.running,
-        processes=processes,
-        release=None if local is None else local.release,
-        plots_elsewhere=local is not None,
-        compile_for_others=local is not None and local.pin_later,
+        processes=Processes.beside(local, processes),
     )
     import jax
 

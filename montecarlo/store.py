@@ -62,6 +62,18 @@ def claim(directory: Path, cfg: _config.MonteCarloConfig, resume: bool) -> None:
     atomic_write_bytes(stored, cfg.to_toml().encode())
 
 
+def balanced_chunk(runs: int, chunk_size: int) -> int:
+    """The chunk size actually used: the smallest that keeps the number of chunks of
+    ``chunk_size`` (10,000 runs in chunks of 256: 40 chunks of 250, not 39 of 256 and a 41st
+    padded with 240 runs computed for nothing). Results do not depend on it."""
+    return -(-runs // -(-runs // chunk_size))
+
+
+def chunk_bounds(runs: int, chunk: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` of every chunk of ``chunk`` runs (the last one may be shorter)."""
+    return [(a, min(a + chunk, runs)) for a in range(0, runs, chunk)]
+
+
 def chunk_path(directory: Path, k: int) -> Path:
     return Path(directory) / "chunks" / f"c{k:06d}.npz"
 

@@ -18,6 +18,7 @@ from jaxftc.distribution import sample
 from jaxftc.plants import cart_pole as plant
 from montecarlo import cli, config, report, runner, stats, store
 from montecarlo.engine import NOISE_STREAM, Engine, envelope, run_keys
+from montecarlo.processes import Processes
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "montecarlo.duration=0.5", "--set", "montecarlo.envelope_runs=3"]
@@ -145,9 +146,8 @@ def test_figures_shared_with_another_process_are_each_drawn_once(reference_dir, 
     assert store.claim_figure(out, "sensitivity") and store.claim_figure(out, "ageing")
     record = {"figures": {"sensitivity": "sensitivity.png"}, "plots_s": 0.5, "process": 1}
     store.plots_record(out).write_text(json.dumps(record))
-    runner.run(
-        _cfg(chunk=2), out, resume=True, progress=False, others=lambda: False, plots_elsewhere=True
-    )
+    alone_now = Processes(others=lambda: False, plots_elsewhere=True)
+    runner.run(_cfg(chunk=2), out, resume=True, progress=False, processes=alone_now)
     run = json.loads((out / "run.json").read_text())
     names = [f"{n}.png" for n in report.FIGURES]
     assert run["plots"] == names and sorted(p.name for p in out.glob("*.png")) == sorted(names)
@@ -238,7 +238,11 @@ def test_the_first_process_marks_its_compile_and_removes_the_mark_when_stopped(t
 
     with pytest.raises(KeyboardInterrupt):
         runner.run(
-            _cfg(chunk=2), out, progress=False, check_interrupt=stop, compile_for_others=True
+            _cfg(chunk=2),
+            out,
+            progress=False,
+            check_interrupt=stop,
+            processes=Processes(compile_for_others=True),
         )
     assert seen[-1] and not any(seen[:-1])  # marked once compiled
     assert not store.compiled_mark(out).exists() and not list(out.glob("chunks/*"))
