@@ -1,91 +1,57 @@
-"""Friction compensators added to the LQR action: ``u = u_LQR + F_comp`` once switched on.
+"""The compensator selector: which estimator's force is added to the LQR action.
 
-- ``none``: no compensation.
-- ``nlga``: the adaptive filter's estimate ``F_hat = -fhat`` (paper Sec. 3).
-- ``model``: paper Eq. 17, ``Fc sign(v_f) + Fv v_f`` (plus a constant offset force), on the
-  measured sliding velocity low-pass filtered by ``lam/(s + lam)`` (paper Sec. 4); ``Fc, Fv``
-  may differ from the plant's (a stale model).
-- ``oracle``: the true friction force at the sample, an upper bound for comparisons.
-- the rival estimators of :mod:`jaxftc.estimators` (``eso``, ``dob``, ``kalman``,
-  ``super_twisting``): their estimate on the NLGA decoupled channel.
+``u = u_LQR + F_comp`` once switched on, ``F_comp`` the estimate of the estimator that
+``compensator.kind`` names (:mod:`jaxftc.estimators`: the registry). A selector is a one-hot
+vector over the registered estimators (:func:`kinds`), a pytree leaf: one compiled rollout
+serves every compensator it runs, and ``vmap`` over stacked selectors runs them side by side
+(paired comparisons).
 
 :data:`KINDS` are the paper's four (what ``reproduce`` and the Monte Carlo compare by default);
-:data:`ALL` adds the rivals. A selector is one-hot over :data:`ALL`.
+``ALL`` and ``RIVALS`` are read from the registry when asked for (an estimator registered later
+is in them).
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
 from . import estimators
-from .friction import smooth_sign
+from .estimators.model import ModelCompensatorParams as ModelCompensatorParams
+from .estimators.model import model_friction as model_friction
+from .estimators.model import model_velocity_decay as model_velocity_decay
+from .estimators.model import model_velocity_update as model_velocity_update
 
-KINDS = ("none", "nlga", "model", "oracle")
+KINDS = estimators.PAPER
 """The paper's compensators: none, the NLGA filter, the model-based one, the true friction."""
-RIVALS = estimators.names()
-"""The rival channel estimators (:mod:`jaxftc.estimators`)."""
-ALL = KINDS + RIVALS
-"""Every compensator kind, in selector order."""
 
 
-class ModelCompensatorParams(NamedTuple):
-    coulomb: Array  # Fc of the model, N
-    viscous: Array  # Fv of the model, N s/m
-    bandwidth: Array  # velocity low-pass bandwidth, rad/s
-    smoothing: Array  # eps of sign(v) -> tanh(v/eps); 0 = exact
-    offset: Array  # constant offset force, N
+def kinds() -> tuple[str, ...]:
+    """Every compensator kind, in selector order (:func:`jaxftc.estimators.kinds`)."""
+    return estimators.kinds()
 
 
-def model_velocity_decay(p: ModelCompensatorParams, sample_time: Array) -> Array:
-    """Per-sample decay ``exp(-lam T)`` of the velocity low-pass (compute once per rollout)."""
-    return jnp.exp(-p.bandwidth * sample_time)
-
-
-def model_velocity_update(
-    filtered: Array,
-    measured: Array,
-    p: ModelCompensatorParams,
-    sample_time: Array,
-    decay: Array | None = None,
-) -> Array:
-    """One sample of the unity-gain low-pass ``lam/(s+lam)`` (exact for a held input).
-
-    ``decay`` is :func:`model_velocity_decay`, when the caller has it already.
-    """
-    if decay is None:
-        decay = model_velocity_decay(p, sample_time)
-    return decay * filtered + (1.0 - decay) * measured
-
-
-def model_friction(
-    filtered_velocity: Array, p: ModelCompensatorParams, smooth: bool | None = None
-) -> Array:
-    """Model-based friction estimate of paper Eq. 17 on the filtered velocity, N (without the
-    constant ``p.offset``, which the rollout adds where the scenario has one). ``smooth``:
-    :func:`jaxftc.friction.smooth_sign`'s static choice (``None``: by ``p.smoothing > 0``)."""
-    sign = smooth_sign(filtered_velocity, p.smoothing, smooth)
-    return p.coulomb * sign + p.viscous * filtered_velocity
+def __getattr__(name: str):
+    if name == "ALL":  # every compensator kind, in selector order
+        return estimators.kinds()
+    if name == "RIVALS":  # the estimators compiled in only when selected
+        return estimators.selected()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def one_hot(kind: str, dtype=jnp.float32) -> Array:
-    """Selector of compensator ``kind``: a one-hot ``(len(ALL),)`` over :data:`ALL`.
-
-    The selector is a pytree leaf, not static: one compiled rollout serves every compensator,
-    and ``vmap`` over stacked selectors runs them side by side (paired comparisons).
-    """
+    """Selector of compensator ``kind``: a one-hot ``(len(kinds()),)`` over :func:`kinds`."""
     index(kind)
-    return jnp.asarray([k == kind for k in ALL], dtype)
+    return jnp.asarray([k == kind for k in kinds()], dtype)
 
 
 def index(kind: str) -> int:
-    """Position of ``kind`` in :data:`ALL` (and in a selector; the paper's four come first, so
-    it is also the position in a batch over :data:`KINDS`)."""
-    if kind not in ALL:
-        raise ValueError(f"compensator {kind!r} is not one of {', '.join(ALL)}")
-    return ALL.index(kind)
+    """Position of ``kind`` in :func:`kinds` (and in a selector; the paper's four come first,
+    so it is also the position in a batch over :data:`KINDS`)."""
+    all_kinds = kinds()
+    if kind not in all_kinds:
+        raise ValueError(f"compensator {kind!r} is not one of {', '.join(all_kinds)}")
+    return all_kinds.index(kind)
 
 
 def selectors(kinds=KINDS, dtype=jnp.float32) -> Array:

@@ -72,6 +72,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import names as _names
 from . import plants as _plants
 from .fields import number
 from .fields import spec as _field
@@ -432,53 +433,40 @@ def sample(dist: Distribution, loop: ClosedLoop, key: Array) -> tuple[ClosedLoop
     p = loop.params
     dtype = p.sample_time.dtype
     draws = draw(dist, key, dtype)
-
-    def value(name: str, reference: Array) -> Array:
-        if name not in draws:
-            return reference
-        return draws[name] * reference if dist[name].relative else draws[name]
-
-    plant_params = p.plant._replace(
-        **{
-            name: value(f"plant.{name}", getattr(p.nominal, name))
-            for name in p.plant._fields
-            if f"plant.{name}" in draws
-        }
-    )
-    common = draws.get("friction_scale", jnp.ones((), dtype))
-    fr = p.friction
-    friction = fr._replace(
-        coulomb=common * value("friction.coulomb", fr.coulomb),
-        static=common * value("friction.static", fr.static),
-        viscous=common * value("friction.viscous", fr.viscous),
-        stribeck_velocity=value("friction.stribeck_velocity", fr.stribeck_velocity),
-    )
+    table = _names.table(loop.config.plant)
+    states = loop.config.plant.state_names
+    new = p
+    for name, drawn in draws.items():
+        if name in ("friction_scale", "noise_std"):
+            continue
+        entry = table[_table_key(name, states)]
+        if dist[name].relative:
+            # A plant parameter is drawn around the nominal model's value (module docstring).
+            ref = ("nominal", *entry.path[1:]) if entry.path[0] == "plant" else entry.path
+            drawn = drawn * _names.read(p, ref)
+        new = _names.write(new, entry.path, drawn)
+    if "friction_scale" in draws:  # friction ageing: Fc, Fs, Fv by one common factor
+        common = draws["friction_scale"]
+        for name in FRICTION_SCALED:
+            path = table[name].path
+            new = _names.write(new, path, common * _names.read(new, path))
+    if "noise_std" in draws:
+        new = new._replace(noise_std=p.noise_std * draws["noise_std"])
     if "friction.offset" in draws:
         loop = loop.with_config(friction_offset=True)
-    noise_std = p.noise_std * draws["noise_std"] if "noise_std" in draws else p.noise_std
-    initial_state = p.initial_state
-    for j, state in enumerate(loop.config.plant.state_names):
-        if f"initial.{state}" in draws:
-            initial_state = initial_state.at[j].set(draws[f"initial.{state}"])
-    nominal = p.nominal._replace(
-        **{
-            name: value(f"nominal.{name}", getattr(p.nominal, name))
-            for name in p.nominal._fields
-            if f"nominal.{name}" in draws
-        }
-    )
-    new = loop.replace(
-        plant=plant_params,
-        nominal=nominal,
-        friction=friction,
-        friction_offset=value("friction.offset", p.friction_offset),
-        noise_std=noise_std,
-        disturbance_std=value("disturbance_std", p.disturbance_std),
-        initial_state=initial_state,
-    )
+    new = ClosedLoop(loop.config, new)
     if any(name.startswith("nominal.") for name in draws):
         new = new.redesign()  # the controller designed on the drawn model, as the filter
     return new, draws
+
+
+def _table_key(name: str, states) -> str:
+    """The name-table key (:mod:`jaxftc.names`) of distribution parameter ``name``."""
+    if name == "disturbance_std":
+        return "disturbance.std"
+    if name.startswith("initial."):
+        return f"initial.state[{states.index(name.split('.', 1)[1])}]"
+    return name
 
 
 def friction_scale(dist: Distribution, draws: Mapping[str, Any]) -> Any:

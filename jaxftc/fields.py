@@ -39,7 +39,8 @@ def spec(
         default: the default value (``None`` with ``optional``: "follow another value").
         kind: ``float``, ``int``, ``bool``, ``str`` or ``tuple`` (a list of floats).
         low, high, low_open: bounds (``low_open``: ``> low``).
-        choices: allowed strings.
+        choices: allowed strings, or a function returning them (read at validation: a
+            registry that grows).
         length: a tuple's length (an int, or :data:`STATES`).
         optional: ``None`` is allowed.
         allow_inf: ``+-inf`` is allowed (a float within the bounds).
@@ -74,7 +75,7 @@ def describe(meta) -> str:
     if meta["kind"] is bool:
         return "true or false"
     if meta["choices"]:
-        return "one of " + ", ".join(meta["choices"])
+        return "one of " + ", ".join(choices(meta))
     parts = []
     if meta["low"] is not None:
         parts.append(("> " if meta["low_open"] else ">= ") + _bound(meta["low"]))
@@ -84,6 +85,12 @@ def describe(meta) -> str:
     if meta["allow_inf"]:
         rule += " (inf allowed)"
     return rule
+
+
+def choices(meta) -> tuple[str, ...]:
+    """The allowed strings of a field (its ``choices``, called when it is a function)."""
+    c = meta["choices"]
+    return tuple(c() if callable(c) else c)
 
 
 def printable(text) -> str:
@@ -160,7 +167,7 @@ def coerce(path: str, value: Any, meta, n_states: int | None = None):
     if kind is str:
         if not isinstance(value, str):
             raise ScenarioError(f"{path} = {value!r}: must be a string, {describe(meta)}")
-        if meta["choices"] and value not in meta["choices"]:
+        if meta["choices"] and value not in choices(meta):
             raise ScenarioError(f"{path} = {value!r}: must be {describe(meta)}")
         return value
     if kind is tuple:

@@ -1,19 +1,26 @@
-"""The closed loop of paper Fig. 2 as one pure function: plant + friction + NLGA filter + state
+"""The closed loop of paper Fig. 2 as one pure function: plant + friction + estimators + state
 feedback + compensator, sampled-data, rolled out with ``lax.scan``, for any
 :class:`~jaxftc.plants.Plant`.
 
 :func:`build` turns a validated :class:`~jaxftc.scenario.Scenario` into a :class:`ClosedLoop`
 pytree: its leaves are every float of the scenario (plant and nominal parameters, friction,
-filter gains, feedback gain, noise levels, ...) and its static part is what changes shapes or
-code paths (the plant, model choices, number of steps, substeps). :func:`rollout`
-``(loop, key)`` is pure: it compiles once per static part, ``vmap``s over keys and over any
-leaf, and is differentiable with respect to every leaf (use ``friction.smoothing > 0`` for
-gradients through the friction).
+estimator gains, feedback gain, noise levels, ...; the scenario keys and the leaves they set
+are :mod:`jaxftc.names`) and its static part is what changes shapes or code paths (the plant,
+model choices, number of steps, substeps). :func:`rollout` ``(loop, key)`` is pure: it
+compiles once per static part, ``vmap``s over keys and over any leaf, and is differentiable
+with respect to every leaf (use ``friction.smoothing > 0`` for gradients through the
+friction).
+
+The pieces: :func:`init` and :func:`step` (one sample, public: a user's own loop), the noise
+strategies (:mod:`jaxftc.streams`), and the recorders around the step in the scan (the
+trajectory, the metrics' running sums, the kept estimate errors of the Monte Carlo's
+envelope).
 
 Timing, per sample ``k`` (``t_k = k T``): measure ``x_k + noise``; ``u_k = sat(-K (x_meas -
-x_ref) + F_comp)`` with the filter's estimate from the samples before ``k`` (``sat`` clips to
-``controller.max_input``); update the filter with ``(y_k, M1_k, M2(x_meas, u_k))``; integrate
-the plant over ``[t_k, t_k + T]`` by RK4 with ``u_k`` and the disturbance ``d_k`` held.
+x_ref) + F_comp)`` with the selected estimator's estimate from the samples before ``k``
+(``sat`` clips to ``controller.max_input``); update the estimators with ``(y_k, M1_k,
+M2(x_meas, u_k))``; integrate the plant over ``[t_k, t_k + T]`` by RK4 with ``u_k`` and the
+disturbance ``d_k`` held.
 """
 
 from __future__ import annotations
@@ -30,7 +37,8 @@ import numpy as np
 from jax import Array
 
 from . import adaptive_filter as af
-from . import compensators, estimators, friction, lqr, nlga, noise, reference
+from . import compensators, estimators, friction, lqr, names, nlga, reference, streams
+from .estimators import Sample
 from .metrics import Metrics, accumulate, accumulator, finalize
 from .plants import Plant
 from .scenario import Scenario, ScenarioError
@@ -92,9 +100,11 @@ class LoopConfig:
     """The states checked against ``state_limit`` (its finite entries at build; the limits
     themselves are leaves). Fixed at build so that unchecked states cost nothing per step."""
     estimators: tuple = ()
-    """The rival estimators (:mod:`jaxftc.estimators`) this program runs beside the NLGA filter
-    (which always runs: the metrics report its estimate). Static: a scenario compiles in only
-    the one its ``compensator.kind`` selects, so the NLGA-only loop costs what it did."""
+    """The estimators with ``runs = "selected"`` (:mod:`jaxftc.estimators`: the rival channel
+    estimators and a user's) this program runs beside those that always run (the NLGA filter
+    and the model-based compensator, whose estimates the metrics report, and the oracle).
+    Static: a scenario compiles in only the one its ``compensator.kind`` selects, so the
+    NLGA-only loop costs what it did."""
     noise_stream: str = "per_step"
     """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s ``n + 1`` values
     from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
@@ -216,8 +226,8 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
     def a(v):
         return jnp.asarray(np.asarray(v, np.float64), dtype)
 
-    names = model.parameter_names
-    nominal64 = tuple(float(getattr(s.nominal, k)) for k in names)
+    parameter_names = model.parameter_names
+    nominal64 = tuple(float(getattr(s.nominal, k)) for k in parameter_names)
     if s.controller.gain is None:
         try:
             lqr.check(model, nominal64, s.controller.state_weight, s.controller.input_weight)
@@ -232,30 +242,24 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         estimators.check_channel(s.compensator.kind, model, nominal)
     gains = estimator_gains(s)
     fr, cp = s.friction, s.compensator
-    start, stop = s.window
 
-    def follow(value, default):
-        return a(default if value is None else value)
+    def resolved(e) -> tuple:
+        """Estimator ``e``'s Params with every gain resolved through the name table."""
+        table = names.table(model)
+        values = {}
+        for g in e.gains:
+            key = e.gain_key(g.name) if g.scenario else f"{e.name}:{g.name}"
+            values[g.name] = a(names.value(s, table[key].key))
+        return e.Params(**values)
 
     params = LoopParams(
         plant=model.params(s.plant, dtype),
         nominal=nominal,
         friction=friction.FrictionParams(
-            a(fr.coulomb),
-            a(fr.static),
-            a(fr.viscous),
-            a(fr.stribeck_velocity),
-            a(fr.smoothing),
-            a(fr.lugre_stiffness),
-            a(fr.lugre_damping),
+            *(a(getattr(fr, f)) for f in friction.FrictionParams._fields)
         ),
         friction_offset=a(fr.offset),
-        filter=af.FilterParams(
-            a(s.filter.forgetting_factor),
-            a(s.filter.bandwidth),
-            a(s.filter.initial_covariance),
-            a(s.filter.max_covariance),
-        ),
+        filter=resolved(estimators.get("nlga")),
         estimators={
             name: estimators.get(name).params(dtype, **values) for name, values in gains.items()
         },
@@ -263,13 +267,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         state_weight=a(s.controller.state_weight),
         input_weight=a(s.controller.input_weight),
         max_input=a(s.controller.max_input),
-        model_compensator=compensators.ModelCompensatorParams(
-            coulomb=follow(cp.model_coulomb, fr.coulomb),
-            viscous=follow(cp.model_viscous, fr.viscous),
-            bandwidth=follow(cp.model_bandwidth, s.filter.bandwidth),
-            smoothing=a(fr.smoothing),
-            offset=follow(cp.model_offset, fr.offset),
-        ),
+        model_compensator=resolved(estimators.get("model")),
         compensator=compensators.one_hot(cp.kind, dtype),
         switch_on=a(cp.switch_on),
         reference=reference.ReferenceParams(
@@ -279,8 +277,8 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         disturbance_std=a(s.disturbance.std),
         initial_state=a(s.initial.state),
         sample_time=a(s.simulation.sample_time),
-        window_start=a(start),
-        window_stop=a(stop),
+        window_start=a(names.value(s, "metrics.window_start")),
+        window_stop=a(names.value(s, "metrics.window_stop")),
         state_limit=a(s.simulation.state_limit),
     )
     config = LoopConfig(
@@ -340,26 +338,10 @@ def estimator_gains(scenario: Scenario) -> dict[str, dict[str, float]]:
     r = max(float(np.sum((dy * sigma) ** 2)), floor)
     fr = s.friction
     force = max(fr.coulomb, fr.static) + abs(fr.offset) or 1.0
-    w = estimators.COMPARABLE_BANDWIDTH
-    kalman = given["kalman"]
-    if kalman["output_noise"] is None:
-        kalman["output_noise"] = _round(r)
-    if kalman["friction_intensity"] is None:
-        kalman["friction_intensity"] = _round(
-            float(
-                estimators.kalman.friction_intensity_for_bandwidth(
-                    w, m1, kalman["output_noise"], s.simulation.sample_time
-                )
-            )
-        )
-    if kalman["initial_friction_variance"] is None:
-        kalman["initial_friction_variance"] = _round(force**2)
-    st = given["super_twisting"]
-    if st["derivative_bound"] is None:
-        st["derivative_bound"] = _round(w * m1 * force)
-    if st["smoothing"] is None:
-        st["smoothing"] = _round(math.sqrt(r))
-    return given
+    channel = estimators.Channel(
+        m1, r, force, estimators.COMPARABLE_BANDWIDTH, s.simulation.sample_time
+    )
+    return {name: estimators.get(name).derive(g, channel) for name, g in given.items()}
 
 
 @partial(jax.jit, static_argnums=0)
@@ -371,10 +353,6 @@ def _channel_at(model: Plant, nominal, x0):
     m1 = out.m1(tuple(x0[j] for j in range(n)), nominal)
     dy = jax.grad(lambda x: out.output(tuple(x[j] for j in range(n)), nominal))(x0)
     return m1, dy
-
-
-def _round(value: float) -> float:
-    return float(f"{value:.4g}")
 
 
 def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:
@@ -435,18 +413,226 @@ def integrate_plant(cfg: LoopConfig, p: LoopParams, w, u: Array, d: Array):
     return jnp.stack(v) if stacked else v
 
 
-class _Carry(NamedTuple):
-    w: tuple  # (x_1, ..., x_n, z), scalars
-    filter: af.FilterState
-    estimators: tuple  # states of config.estimators, in order
+class LoopState(NamedTuple):
+    """The closed loop between two samples: what :func:`init` returns and :func:`step`
+    advances (a pytree; ``vmap`` it with the loop or the key)."""
+
+    plant: tuple  # (x_1, ..., x_n, z): the plant's state and the friction state, scalars
+    estimators: tuple  # the states of running_estimators(config), in order
     last_input: Array  # u of the previous sample (total variation of u)
-    model_velocity: Array
-    acc: object
-    diverged: Array
-    nonfinite: Array
-    draw: tuple  # per_step/counter noise: sample k's n + 1 standard normals (float32), else ()
-    next_key: object  # per_step noise: noise.sample_key(key, k + 1), else ()
-    kept: object = ()  # with keep_every = E: the applied estimate's error every E samples
+    diverged: Array  # a limited state passed its limit (the run is frozen)
+    nonfinite: Array  # the state went non-finite (the run is frozen)
+    noise: object  # the noise stream's carried draw (jaxftc.streams), () for "block"
+
+
+class StepOutput(NamedTuple):
+    """What one :func:`step` produced: the trajectory's row at sample ``k`` and what the
+    metrics read of it."""
+
+    trajectory: Trajectory  # the row of sample k (scalars; state and measured_state (n,))
+    failed: Array  # the run has failed (diverged or non-finite) by the end of sample k
+    control_change: Array  # |u_k - u_{k-1}| (0 at k = 0)
+
+
+def running_estimators(config: LoopConfig) -> tuple:
+    """The estimators a loop of static ``config`` runs, each specialised to it: those that
+    run always (the NLGA filter, the model-based compensator, the oracle), then
+    ``config.estimators``."""
+    always = [e for e in map(estimators.get, estimators.kinds()) if e.runs == "always"]
+    return tuple(e.specialise(config) for e in (*always, *config.estimators))
+
+
+def estimator_params(loop: ClosedLoop, estimator):
+    """The ``Params`` of ``estimator`` in ``loop``."""
+    p = loop.params
+    if estimator.params_field is not None:
+        return getattr(p, estimator.params_field)
+    if estimator.name in p.estimators:
+        return p.estimators[estimator.name]
+    return estimator.Params()
+
+
+class _Constants(NamedTuple):
+    """What every step of one run reads and none changes, computed once per run."""
+
+    coefficients: tuple  # of running_estimators, in order
+    stream: object  # jaxftc.streams.constants of the key
+
+
+def _constants(loop: ClosedLoop, key: Array) -> _Constants:
+    p = loop.params
+    coeffs = tuple(
+        e.coefficients(estimator_params(loop, e), p.sample_time)
+        for e in running_estimators(loop.config)
+    )
+    return _Constants(coeffs, streams.constants(loop.config.noise_stream, key))
+
+
+def init(loop: ClosedLoop, key: Array) -> LoopState:
+    """The loop's state before sample 0 for the run of ``key``: the plant at
+    ``initial.state``, every estimator at rest, the noise stream started.
+
+    With :func:`step`, a user's own loop: ``rollout`` is ``lax.scan`` of ``step`` from
+    ``init`` (docs/examples/own_loop.py reproduces it exactly)."""
+    return _init(loop, key, _constants(loop, key))
+
+
+def _init(loop: ClosedLoop, key: Array, consts: _Constants) -> LoopState:
+    cfg, p = loop.config, loop.params
+    dtype = p.sample_time.dtype
+    zero = jnp.zeros((), dtype)
+    nx = cfg.plant.n_states
+    false = jnp.zeros((), bool)
+    states = tuple(
+        e.init_state(estimator_params(loop, e), c, dtype)
+        for e, c in zip(running_estimators(cfg), consts.coefficients, strict=True)
+    )
+    w0 = tuple(p.initial_state[j] for j in range(nx)) + (zero,)
+    noise0 = streams.init(cfg.noise_stream, consts.stream, nx)
+    return LoopState(w0, states, zero, false, false, noise0)
+
+
+def step(loop: ClosedLoop, key: Array, state: LoopState, k: Array) -> tuple[LoopState, StepOutput]:
+    """Advance the loop over sample ``k`` (``t_k = k T``), as :func:`rollout` does.
+
+    Per sample: measure ``x_k + noise``; ``u_k = sat(-K (x_meas - x_ref) + F_comp)`` with the
+    selected estimator's estimate (paper Fig. 2); update the estimators with
+    ``(y_k, M1_k, M2(x_meas, u_k))``; integrate the plant over ``[t_k, t_k + T]`` by RK4 with
+    ``u_k`` and ``d_k`` held. A run that diverged or went non-finite stays frozen.
+
+    Args:
+        loop: from :func:`build`; its noise stream must be ``per_step`` or ``counter``
+            (``block`` draws the whole horizon up front: use :func:`rollout`).
+        key: the run's PRNG key (the same at every sample).
+        state: from :func:`init` or the previous step.
+        k: the sample number, ``uint32``.
+
+    Returns:
+        ``(state at sample k + 1, StepOutput of sample k)``.
+    """
+    if loop.config.noise_stream == "block":
+        raise ValueError(
+            "noise_stream 'block' draws the whole horizon up front: step needs 'per_step' or "
+            "'counter' (loop.with_config(noise_stream=...)), or use rollout"
+        )
+    k = jnp.asarray(k, jnp.uint32)
+    t = k.astype(loop.params.sample_time.dtype) * loop.params.sample_time
+    return _step(loop, _constants(loop, key), state, t, k, ())
+
+
+def _step(loop, consts: _Constants, state: LoopState, t, k, noise_inputs):
+    cfg, p = loop.config, loop.params
+    plant = cfg.plant
+    nx = plant.n_states
+    dtype = p.sample_time.dtype
+    zero = jnp.zeros((), dtype)
+    noise_k, d_k, noise_next = streams.sample(
+        cfg.noise_stream,
+        consts.stream,
+        state.noise,
+        k,
+        noise_inputs,
+        p.noise_std,
+        p.disturbance_std,
+        dtype,
+    )
+    x, z = state.plant[:nx], state.plant[nx]
+    xm = tuple(x[j] + noise_k[j] for j in range(nx))
+    if cfg.feedforward:
+        r, r_dot = reference.position_and_velocity(cfg.reference, t, p.reference)
+    else:
+        r = reference.position(cfg.reference, t, p.reference)
+        r_dot = jnp.zeros_like(r)
+    x_ref = plant.reference_state(r, r_dot)
+    feedback = p.gain[0] * (xm[0] - x_ref[0])
+    for j in range(1, nx):
+        feedback = feedback + p.gain[j] * (xm[j] - x_ref[j])
+
+    # Estimate, from the states before this sample's update.
+    f_true = plant_friction(cfg, p, x, z)
+    sample = Sample(xm, f_true)
+    running = running_estimators(cfg)
+    estimates, states = {}, []
+    for e, s, c in zip(running, state.estimators, consts.coefficients, strict=True):
+        f, s = e.estimate(s, sample, c)
+        estimates[e.name] = f
+        states.append(s)
+    f_est = compensators.select(p.compensator, estimates)
+    f_comp = jnp.where(t >= p.switch_on, f_est, zero)
+
+    # Control, then the channel (paper Eq. 13-15) with u_k applied over the sample.
+    u = f_comp - feedback
+    if cfg.saturated:
+        u = jnp.clip(u, -p.max_input, p.max_input)
+    out = decoupled_output(plant)
+    m1, m2 = out.m1(xm, p.nominal), out.m2(xm, u, p.nominal)
+    y = out.output(xm, p.nominal)
+    states = tuple(
+        e.update(s, y, m1, m2, c)
+        for e, s, c in zip(running, states, consts.coefficients, strict=True)
+    )
+
+    # Integrate; a failed run is frozen where it failed, so one bad run cannot poison a batch.
+    w_next = integrate_plant(cfg, p, state.plant, u, d_k)
+    finite = jnp.isfinite(w_next[0])
+    for wi in w_next[1:]:
+        finite = finite & jnp.isfinite(wi)
+    nonfinite = state.nonfinite | ~finite
+    diverged = state.diverged
+    for j in cfg.limited_states:
+        diverged = diverged | (jnp.abs(x[j]) > p.state_limit[j])
+    failed = nonfinite | diverged
+    w_next = tuple(jnp.where(failed, a, b) for a, b in zip(state.plant, w_next, strict=True))
+
+    row = Trajectory(
+        t,
+        jnp.stack(x),
+        jnp.stack(xm),
+        plant.tracked_output(x),
+        r,
+        u,
+        f_true,
+        estimates["nlga"],
+        estimates["model"],
+        f_comp,
+        d_k,
+        state.estimators[[e.name for e in running].index("nlga")].covariance,
+        plant.excursion(x),
+        f_est,
+    )
+    change = jnp.where(t > 0, jnp.abs(u - state.last_input), zero)
+    new = LoopState(w_next, states, u, diverged, nonfinite, noise_next)
+    return new, StepOutput(row, failed, change)
+
+
+def _accumulate(acc, p: LoopParams, out: StepOutput):
+    """The metrics' running sums after one step (jaxftc.metrics)."""
+    row, failed = out.trajectory, out.failed
+    t = row.time
+    return accumulate(
+        acc,
+        in_window=(t >= p.window_start) & (t < p.window_stop) & ~failed,
+        before=(t < p.switch_on) & ~failed,
+        tracking_error=row.output - row.reference,
+        estimate_error=row.friction_estimate - row.friction,
+        model_estimate_error=row.model_friction_estimate - row.friction,
+        compensator_estimate_error=row.estimate - row.friction,
+        excursion=jnp.where(failed, jnp.zeros_like(row.excursion), row.excursion),
+        control=row.control,
+        control_change=out.control_change,
+    )
+
+
+def _keep(kept, k, out: StepOutput, every: int):
+    """The applied estimate's error written into slot ``k // every`` every ``every`` samples
+    (in place: XLA updates the carry's buffer)."""
+    slot = k // jnp.uint32(every)
+    now = jnp.where(
+        k % jnp.uint32(every) == 0,
+        out.trajectory.estimate - out.trajectory.friction,
+        jax.lax.dynamic_index_in_dim(kept, slot, keepdims=False),
+    )
+    return jax.lax.dynamic_update_index_in_dim(kept, now, slot, 0)
 
 
 def _simulate(
@@ -465,188 +651,27 @@ def _simulate(
                 f"{cfg.n_steps}"
             )
     dtype = p.sample_time.dtype
-    plant = cfg.plant
-    nx = plant.n_states
     n = cfg.n_steps
     times = jnp.arange(n, dtype=dtype) * p.sample_time
-    per_step = cfg.noise_stream == "per_step"
-    counter = cfg.noise_stream == "counter"
-    if counter:
-        run_words = noise.counter_key(key)
-    if per_step or counter:
-        noise_inputs = (jnp.arange(n, dtype=jnp.uint32),)
-    else:
-        k_noise, k_dist = jax.random.split(key)
-        # Drawn in float32 whatever the dtype, so float32 and float64 runs of one key see the
-        # same noise and disturbance (the per-run comparison between dtypes is then meaningful).
-        state_noise = jax.random.normal(k_noise, (n, nx), jnp.float32).astype(dtype)
-        noise_inputs = (
-            state_noise * p.noise_std[None, :],
-            jax.random.normal(k_dist, (n,), jnp.float32).astype(dtype) * p.disturbance_std,
-        )
-        if keep_every:  # the sample index, for the kept samples
-            noise_inputs += (jnp.arange(n, dtype=jnp.uint32),)
-    coeffs = af.discretize(p.filter, p.sample_time)
-    rivals = cfg.estimators
-    rival_coeffs = tuple(e.coefficients(p.estimators[e.name], p.sample_time) for e in rivals)
-    model_decay = compensators.model_velocity_decay(p.model_compensator, p.sample_time)
-    out = decoupled_output(plant)
-    zero = jnp.zeros((), dtype)
-    vi = plant.velocity_index
-
-    def step(c: _Carry, inputs):
-        if per_step or counter:
-            t, k = inputs
-            # = jax.random.normal(fold_in(key, k), (n + 1,), float32) (jaxftc.noise),
-            # pipelined: sample k's draw was made in step k - 1 and sample k + 2's key is made
-            # now. Values carried by the loop are computed once per step; XLA:CPU would
-            # otherwise copy the hashes into every kernel that reads the measurement (about
-            # 3x slower).
-            draw = [v.astype(dtype) for v in c.draw]
-            if counter:  # pipelined the same way (measured: as fast as drawing in the step)
-                next_draw = noise.counter_normals(run_words, k + jnp.uint32(1), nx + 1)
-                next_key = ()
-            else:
-                next_draw = noise.sample_normals(c.next_key, nx + 1)
-                next_key = noise.sample_key(key, k + jnp.uint32(2))
-            noise_k = tuple(draw[j] * p.noise_std[j] for j in range(nx))
-            d_k = draw[nx] * p.disturbance_std
-        else:
-            t, noise_k, d_k, *index = inputs
-            k = index[0] if index else None
-            next_draw = next_key = ()
-        x, z = c.w[:nx], c.w[nx]
-        xm = tuple(x[j] + noise_k[j] for j in range(nx))
-        if cfg.feedforward:
-            r, r_dot = reference.position_and_velocity(cfg.reference, t, p.reference)
-        else:
-            r = reference.position(cfg.reference, t, p.reference)
-            r_dot = jnp.zeros_like(r)
-        x_ref = plant.reference_state(r, r_dot)
-        feedback = p.gain[0] * (xm[0] - x_ref[0])
-        for j in range(1, nx):
-            feedback = feedback + p.gain[j] * (xm[j] - x_ref[j])
-        f_nlga = af.friction_estimate(c.filter)
-        v_model = compensators.model_velocity_update(
-            c.model_velocity, xm[vi], p.model_compensator, p.sample_time, decay=model_decay
-        )
-        f_model = compensators.model_friction(v_model, p.model_compensator, cfg.smooth_friction)
-        if cfg.friction_offset:
-            f_model = f_model + p.model_compensator.offset
-        f_true = plant_friction(cfg, p, x, z)
-        on = t >= p.switch_on
-        estimates = {"nlga": f_nlga, "model": f_model, "oracle": f_true}
-        for e, state in zip(rivals, c.estimators, strict=True):
-            estimates[e.name] = e.friction_estimate(state)
-        f_est = compensators.select(p.compensator, estimates)
-        f_comp = jnp.where(on, f_est, zero)
-        u = f_comp - feedback
-        if cfg.saturated:
-            u = jnp.clip(u, -p.max_input, p.max_input)
-        # M1, M2 of the generic design (paper Eq. 14-15), by forward-mode autodiff.
-        m1, m2 = out.m1(xm, p.nominal), out.m2(xm, u, p.nominal)
-        y = out.output(xm, p.nominal)
-        filt = af.update(c.filter, y, m1, m2, coeffs)
-        rival_states = tuple(
-            e.update(state, y, m1, m2, k)
-            for e, state, k in zip(rivals, c.estimators, rival_coeffs, strict=True)
-        )
-        w_next = integrate_plant(cfg, p, c.w, u, d_k)
-        # A failed run is frozen where it failed, so one bad run cannot poison a batch.
-        finite = jnp.isfinite(w_next[0])
-        for wi in w_next[1:]:
-            finite = finite & jnp.isfinite(wi)
-        nonfinite = c.nonfinite | ~finite
-        diverged = c.diverged
-        for j in cfg.limited_states:
-            diverged = diverged | (jnp.abs(x[j]) > p.state_limit[j])
-        failed = nonfinite | diverged
-        w_next = tuple(jnp.where(failed, a, b) for a, b in zip(c.w, w_next, strict=True))
-        y_track = plant.tracked_output(x)
-        excursion = plant.excursion(x)
-        acc = accumulate(
-            c.acc,
-            in_window=(t >= p.window_start) & (t < p.window_stop) & ~failed,
-            before=(t < p.switch_on) & ~failed,
-            tracking_error=y_track - r,
-            estimate_error=f_nlga - f_true,
-            model_estimate_error=f_model - f_true,
-            compensator_estimate_error=f_est - f_true,
-            excursion=jnp.where(failed, zero, excursion),
-            control=u,
-            control_change=jnp.where(t > 0, jnp.abs(u - c.last_input), zero),
-        )
-        kept = c.kept
-        if keep_every:  # in place, one element per step (XLA updates the carry's buffer)
-            slot = k // jnp.uint32(keep_every)
-            now = jnp.where(
-                k % jnp.uint32(keep_every) == 0,
-                f_est - f_true,
-                jax.lax.dynamic_index_in_dim(kept, slot, keepdims=False),
-            )
-            kept = jax.lax.dynamic_update_index_in_dim(kept, now, slot, 0)
-        carry = _Carry(
-            w_next,
-            filt,
-            rival_states,
-            u,
-            v_model,
-            acc,
-            diverged,
-            nonfinite,
-            next_draw,
-            next_key,
-            kept,
-        )
-        if not record:
-            return carry, None
-        return carry, Trajectory(
-            t,
-            jnp.stack(x),
-            jnp.stack(xm),
-            y_track,
-            r,
-            u,
-            f_true,
-            f_nlga,
-            f_model,
-            f_comp,
-            d_k,
-            c.filter.covariance,
-            excursion,
-            f_est,
-        )
-
-    w0 = tuple(p.initial_state[j] for j in range(nx)) + (zero,)
-    false = jnp.zeros((), bool)
-    if per_step:
-        draw0 = noise.step_normals(key, jnp.uint32(0), nx + 1)
-        key1 = noise.sample_key(key, jnp.uint32(1))
-    elif counter:
-        draw0, key1 = noise.counter_normals(run_words, jnp.uint32(0), nx + 1), ()
-    else:
-        draw0 = key1 = ()
-    states0 = tuple(
-        e.init(p.estimators[e.name], k) for e, k in zip(rivals, rival_coeffs, strict=True)
+    consts = _constants(loop, key)
+    noise_inputs = streams.block_inputs(
+        cfg.noise_stream, key, n, cfg.plant.n_states, p.noise_std, p.disturbance_std, dtype
     )
+
+    def body(carry, inputs):
+        state, acc, kept = carry
+        t, k, *block = inputs
+        state, out = _step(loop, consts, state, t, k, tuple(block))
+        acc = _accumulate(acc, p, out)
+        if keep_every:
+            kept = _keep(kept, k, out, keep_every)
+        return (state, acc, kept), (out.trajectory if record else None)
+
     kept0 = jnp.zeros((n // keep_every,), dtype) if keep_every else ()
-    carry0 = _Carry(
-        w0,
-        af.init(p.filter),
-        states0,
-        zero,
-        zero,
-        accumulator(dtype),
-        false,
-        false,
-        draw0,
-        key1,
-        kept0,
-    )
-    carry0 = _batched_from_the_start(carry0, p, key)
+    carry0 = _batched_from_the_start((_init(loop, key, consts), accumulator(dtype), kept0), p, key)
     # Rematerialising the step keeps only the carry per step for the backward pass.
-    body = jax.checkpoint(step) if remat else step
-    inputs = (times, *noise_inputs)
+    body = jax.checkpoint(body) if remat else body
+    inputs = (times, jnp.arange(n, dtype=jnp.uint32), *noise_inputs)
     if record and every > 1:
         blocks = jax.tree.map(lambda a: a.reshape((n // every, every) + a.shape[1:]), inputs)
 
@@ -657,16 +682,17 @@ def _simulate(
         final, traj = jax.lax.scan(block, carry0, blocks)
     else:
         final, traj = jax.lax.scan(body, carry0, inputs)
-    metrics = finalize(final.acc, final.diverged, final.nonfinite)
+    state, acc, kept = final
+    metrics = finalize(acc, state.diverged, state.nonfinite)
     if keep_every:
-        return (times[::keep_every], final.kept), metrics
+        return (times[::keep_every], kept), metrics
     return traj, metrics
 
 
-def _batched_from_the_start(carry: _Carry, p: LoopParams, key: Array) -> _Carry:
-    """``carry`` with an exact zero made of every parameter and the key added to each value
-    but the noise's: the same numbers, but batched from the first step wherever a parameter or
-    the key is.
+def _batched_from_the_start(carry, p: LoopParams, key: Array):
+    """``carry`` (the loop state, the metrics' sums, the kept samples) with an exact zero made
+    of every parameter and the key added to each value but the noise's: the same numbers, but
+    batched from the first step wherever a parameter or the key is.
 
     Why: under ``vmap`` a ``lax.scan`` finds which carried values are batched by batching its
     step again until none changes, one more pass over the whole step per link of the chain
@@ -693,9 +719,11 @@ def _batched_from_the_start(carry: _Carry, p: LoopParams, key: Array) -> _Carry:
             return value | (zero != 0)
         return value + zero.astype(value.dtype)
 
-    noise = ("draw", "next_key")  # left as they were
-    fields = carry._asdict().items()
-    return _Carry(**{k: v if k in noise else jax.tree.map(tie, v) for k, v in fields})
+    state, acc, kept = carry
+    state = LoopState(
+        **{k: v if k == "noise" else jax.tree.map(tie, v) for k, v in state._asdict().items()}
+    )
+    return state, jax.tree.map(tie, acc), jax.tree.map(tie, kept)
 
 
 def rollout(

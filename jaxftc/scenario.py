@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import compensators as _compensators
 from . import estimators as _estimators
 from . import friction as _friction
 from . import plants as _plants
@@ -65,14 +64,6 @@ class Friction:
 
 
 @dataclass(frozen=True)
-class Filter:
-    forgetting_factor: float = _pos(12.0, "beta, 1/s (the paper: 12)")
-    bandwidth: float = _pos(8.8, "lambda of the low-pass 1/(s+lambda), rad/s (the paper: 8.8)")
-    initial_covariance: float = _pos(1.0, "P0")
-    max_covariance: float = _pos(math.inf, "upper bound on P (inf = none)", allow_inf=True)
-
-
-@dataclass(frozen=True)
 class Controller:
     state_weight: tuple = _spec(
         (10.0, 10.0, 10.0, 10.0), tuple, low=0.0, length=STATES, doc="diagonal of the LQR Q"
@@ -90,51 +81,71 @@ class Controller:
     )
 
 
+def _gain_field(g: _estimators.Gain):
+    """The scenario field of an estimator's gain (its rule, unit and default)."""
+    if g.default is not None:
+        note = ""
+    elif g.follows is not None:
+        note = f" (default: {g.follows})"
+    else:
+        note = " (default: derived at build, see docs/model.md)"
+    doc = (f"{g.doc}, {g.unit}" if g.unit else g.doc) + note
+    optional = g.default is None
+    if g.real:
+        return _spec(g.default, float, optional=optional, allow_inf=g.allow_inf, doc=doc)
+    rule = _nonneg if g.nonnegative else _pos
+    return rule(g.default, doc, optional=optional, allow_inf=g.allow_inf)
+
+
+def _gain_fields(section: str) -> list:
+    """``(key, type, field)`` of every scenario key of the estimators whose gains live in
+    ``section`` (:attr:`jaxftc.estimators.Estimator.section`)."""
+    out = []
+    for name in _estimators.in_section(section):
+        e = _estimators.get(name)
+        for g in e.gains:
+            if g.scenario:
+                out.append((f"{e.key_prefix}{g.name}", float, _gain_field(g)))
+    return out
+
+
 @functools.cache
+def _section_class(section: str, registry: tuple) -> type:
+    fixed = []
+    if section == "compensator":
+        kind = _spec("nlga", str, choices=_estimators.kinds, doc="friction compensator")
+        fixed = [
+            ("kind", str, kind),
+            ("switch_on", float, _nonneg(20.0, "time the compensation is switched on, s")),
+        ]
+    title = "".join(w.title() for w in section.split("_"))
+    return dataclasses.make_dataclass(title, [*fixed, *_gain_fields(section)], frozen=True)
+
+
+def section_class(section: str) -> type:
+    """The dataclass of scenario section ``section`` whose keys come from the estimator
+    registry: ``[filter]`` (the NLGA filter's gains), ``[compensator]`` (``kind``,
+    ``switch_on`` and the model-based compensator's ``model_*``), and each channel estimator's
+    own section (:func:`jaxftc.estimators.own_sections`)."""
+    return _section_class(section, _estimators.kinds())
+
+
 def estimator_section(name: str) -> type:
-    """The ``[<name>]`` section dataclass of the rival estimator ``name`` (its gains; a gain
-    whose default is derived at build from the plant and the scenario is ``None``)."""
-    est = _estimators.get(name)
-
-    def gain(g: _estimators.Gain):
-        rule = _nonneg if g.nonnegative else _pos
-        derived = " (default: derived at build, see docs/model.md)" if g.default is None else ""
-        return rule(g.default, f"{g.doc}, {g.unit}{derived}", optional=g.default is None)
-
-    title = "".join(w.title() for w in name.split("_"))
-    fields = [(g.name, float, gain(g)) for g in est.gains]
-    return dataclasses.make_dataclass(f"{title}Gains", fields, frozen=True)
+    """The section dataclass holding the gains of estimator ``name`` (a gain whose default is
+    derived at build from the plant and the scenario, or follows another key, is ``None``)."""
+    return section_class(_estimators.get(name).scenario_section)
 
 
-def _estimator_factory(name: str):
-    return lambda: estimator_section(name)()
+def _default_filter():
+    return section_class("filter")()
 
 
-COMPENSATORS = _compensators.ALL
+def _default_compensator():
+    return section_class("compensator")()
 
 
-@dataclass(frozen=True)
-class Compensator:
-    kind: str = _spec("nlga", str, choices=COMPENSATORS, doc="friction compensator")
-    switch_on: float = _nonneg(20.0, "time the compensation is switched on, s")
-    model_coulomb: float | None = _nonneg(
-        None, "Fc of the model-based compensator (default: the plant's)", optional=True
-    )
-    model_viscous: float | None = _nonneg(
-        None, "Fv of the model-based compensator (default: the plant's)", optional=True
-    )
-    model_bandwidth: float | None = _pos(
-        None,
-        "velocity low-pass bandwidth of the model-based "
-        "compensator, rad/s (default: filter.bandwidth)",
-        optional=True,
-    )
-    model_offset: float | None = _spec(
-        None,
-        float,
-        optional=True,
-        doc="offset force of the model-based compensator (default: the plant's)",
-    )
+def _default_estimator_gains() -> tuple:
+    return tuple((name, section_class(name)()) for name in _estimators.own_sections())
 
 
 REFERENCES = _reference.KINDS
@@ -224,18 +235,44 @@ class Scenario:
     plant: Any = field(default_factory=_default_plant_section)
     nominal: Any = field(default_factory=_default_nominal_section)
     friction: Friction = field(default_factory=Friction)
-    filter: Filter = field(default_factory=Filter)
-    eso: Any = field(default_factory=_estimator_factory("eso"))
-    dob: Any = field(default_factory=_estimator_factory("dob"))
-    kalman: Any = field(default_factory=_estimator_factory("kalman"))
-    super_twisting: Any = field(default_factory=_estimator_factory("super_twisting"))
+    filter: Any = field(default_factory=_default_filter)
     controller: Controller = field(default_factory=Controller)
-    compensator: Compensator = field(default_factory=Compensator)
+    compensator: Any = field(default_factory=_default_compensator)
     reference: Reference = field(default_factory=Reference)
     noise: Noise = field(default_factory=Noise)
     disturbance: Disturbance = field(default_factory=Disturbance)
     initial: Initial = field(default_factory=Initial)
     metrics: Metrics = field(default_factory=Metrics)
+    estimator_gains: tuple = field(default_factory=_default_estimator_gains)
+    """``((name, section), ...)``: the section of each estimator with a section of its own
+    (:func:`jaxftc.estimators.own_sections`), read as ``scenario.<name>``."""
+
+    def __getattr__(self, name: str):
+        # Only called when normal lookup fails: an estimator's own section (scenario.eso).
+        for key, section in self.__dict__.get("estimator_gains", ()):
+            if key == name:
+                return section
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def sections(self) -> dict[str, Any]:
+        """Every section by name, in file order (the estimators' own sections after
+        ``[filter]``)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "estimator_gains":
+                continue
+            out[f.name] = getattr(self, f.name)
+            if f.name == "filter":
+                out.update(self.estimator_gains)
+        return out
+
+    @classmethod
+    def from_sections(cls, sections: Mapping[str, Any]) -> Scenario:
+        """The scenario of ``{name: section}`` (every section, as :meth:`sections` gives)."""
+        own = set(_estimators.own_sections())
+        fixed = {k: v for k, v in sections.items() if k not in own}
+        gains = tuple((k, v) for k, v in sections.items() if k in own)
+        return cls(**fixed, estimator_gains=gains)
 
     @property
     def plant_model(self) -> _plants.Plant:
@@ -249,12 +286,11 @@ class Scenario:
 
     @property
     def window(self) -> tuple[float, float]:
-        start = self.metrics.window_start
-        stop = self.metrics.window_stop
-        return (
-            self.compensator.switch_on if start is None else start,
-            self.simulation.duration if stop is None else stop,
-        )
+        """The metrics window ``(start, stop)``, s, the follow rules resolved
+        (:mod:`jaxftc.names`)."""
+        from . import names
+
+        return names.value(self, "metrics.window_start"), names.value(self, "metrics.window_stop")
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -272,18 +308,18 @@ class Scenario:
                     f"unknown section [{printable(name)}] (allowed: {', '.join(sections)})"
                 )
             sections[name] = section_from(sections[name], name, values, n)
-        scenario = cls(**sections)
+        scenario = cls.from_sections(sections)
         _check_consistency(scenario)
         return scenario
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested plain dict (JSON- and TOML-ready; ``None`` marks 'follow the default')."""
         return {
-            f.name: {
+            name: {
                 k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(getattr(self, f.name)).items()
+                for k, v in dataclasses.asdict(section).items()
             }
-            for f in dataclasses.fields(self)
+            for name, section in self.sections().items()
         }
 
     def with_overrides(self, overrides: Iterable[str] | Mapping[str, Any]) -> Scenario:
@@ -310,9 +346,8 @@ class Scenario:
     def to_toml(self, comments: bool = True) -> str:
         """The scenario as TOML that :func:`load` reads back to an equal scenario."""
         lines = []
-        for f in dataclasses.fields(self):
-            section = getattr(self, f.name)
-            lines.append(f"[{f.name}]")
+        for name, section in self.sections().items():
+            lines.append(f"[{name}]")
             for sf in dataclasses.fields(section):
                 value = getattr(section, sf.name)
                 doc = sf.metadata.get("doc", "")
@@ -348,7 +383,7 @@ _PER_STATE = {
 
 def _default_sections(plant: _plants.Plant) -> dict[str, Any]:
     """Every section of ``plant``'s default scenario, validated."""
-    sections = {f.name: f.default_factory() for f in dataclasses.fields(Scenario)}
+    sections = Scenario().sections()
     plant_cls, nominal_cls = plant_sections(plant)
     sections["plant"], sections["nominal"] = plant_cls(), nominal_cls()
     n = plant.n_states

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from jaxftc import Scenario
-from jaxftc.compensators import ALL as _ALL_KINDS
+from jaxftc import estimators as _estimators
 from jaxftc.compensators import KINDS as _KINDS
 from jaxftc.distribution import Distribution
 from jaxftc.fields import STATES, coerce, integer, names, spec
@@ -181,7 +181,7 @@ def from_tables(
 
 def compensator_list(value, field: str = "montecarlo.compensators") -> tuple[str, ...]:
     """Validated list of compensator kinds (non-empty, known, no repeats)."""
-    return names(value, field, _ALL_KINDS)
+    return names(value, field, _estimators.kinds())
 
 
 def from_toml_file(path: str | Path) -> MonteCarloConfig:

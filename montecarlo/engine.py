@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import jaxftc
+from jaxftc import estimators
 from jaxftc.compensators import KINDS as COMPENSATORS
 from jaxftc.compensators import selectors
 from jaxftc.distribution import Distribution, sample
@@ -262,7 +263,7 @@ ENVELOPE_KINDS = ("nlga", "model")
 
 def envelope_kinds(compensators) -> tuple[str, ...]:
     """The kinds of ``compensators`` that apply an estimate (all but ``none`` and ``oracle``)."""
-    return tuple(k for k in compensators if k not in ("none", "oracle"))
+    return tuple(k for k in compensators if k in estimators.buildable())
 
 
 def envelope(

@@ -12,12 +12,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from jaxftc import estimators
 from jaxftc.distribution import friction_scale
 from jaxftc.provenance import atomic_write_bytes
 
@@ -30,16 +31,24 @@ OK, DIVERGED, NONFINITE = (STATUSES.index(s) for s in ("ok", "diverged", "nonfin
 SUMMARY_METRICS = ("tracking_rmse", "friction_estimate_rmse", "max_abs_excursion", "control_effort")
 
 
-COLORS = {
-    "none": "0.5",
-    "nlga": "C0",
-    "model": "C3",
-    "oracle": "C2",
-    "eso": "C1",
-    "dob": "C4",
-    "kalman": "C5",
-    "super_twisting": "C6",
-}
+class _Colors(Mapping):
+    """Estimator name -> plot colour, from the registry (:func:`jaxftc.estimators.color`: a
+    colour for every name, registered or not)."""
+
+    def __getitem__(self, name: str) -> str:
+        return estimators.color(name)
+
+    def get(self, name, default=None):
+        return estimators.color(name)
+
+    def __iter__(self):
+        return iter(estimators.kinds())
+
+    def __len__(self) -> int:
+        return len(estimators.kinds())
+
+
+COLORS = _Colors()
 
 
 def applied_estimate_rmse(result: ChunkResult, kinds) -> np.ndarray:

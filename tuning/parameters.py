@@ -31,11 +31,11 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
 from jaxftc import ClosedLoop, Scenario, ScenarioError, estimators
+from jaxftc import names as name_table
 
 ALIASES = {
     "filter.beta": "filter.forgetting_factor",
@@ -44,62 +44,49 @@ ALIASES = {
 }
 """The paper's symbols for the two filter gains (paper Eq. 11-12)."""
 
-# scenario name -> ((LoopParams field, sub-field), ...) always written, and the
-# (LoopParams field, sub-field, scenario field that must be unset) written when that field
-# follows this one in jaxftc.build.
-_Target = tuple[str, str]
-TUNABLE: dict[str, tuple[tuple[_Target, ...], tuple[tuple[str, str, str], ...]]] = {
-    "filter.forgetting_factor": ((("filter", "forgetting_factor"),), ()),
-    "filter.bandwidth": (
-        (("filter", "bandwidth"),),
-        (("model_compensator", "bandwidth", "model_bandwidth"),),
-    ),
-    "filter.initial_covariance": ((("filter", "initial_covariance"),), ()),
-    "filter.max_covariance": ((("filter", "max_covariance"),), ()),
-    "friction.coulomb": (
-        (("friction", "coulomb"),),
-        (("model_compensator", "coulomb", "model_coulomb"),),
-    ),
-    "friction.static": ((("friction", "static"),), ()),
-    "friction.viscous": (
-        (("friction", "viscous"),),
-        (("model_compensator", "viscous", "model_viscous"),),
-    ),
-    "friction.stribeck_velocity": ((("friction", "stribeck_velocity"),), ()),
-    "friction.lugre_stiffness": ((("friction", "lugre_stiffness"),), ()),
-    "friction.lugre_damping": ((("friction", "lugre_damping"),), ()),
-    "compensator.model_coulomb": ((("model_compensator", "coulomb"),), ()),
-    "compensator.model_viscous": ((("model_compensator", "viscous"),), ()),
-    "compensator.model_bandwidth": ((("model_compensator", "bandwidth"),), ()),
-}
-"""Every supported name but the plant's own, with the :class:`~jaxftc.LoopParams` leaves it
-writes (:func:`tunable` adds ``plant.<key>``)."""
+_NOT_TUNED = ("controller.max_input", "compensator.switch_on")
+_LOOP_SECTIONS = ("plant", "nominal", "friction", "controller")
 
 
-def tunable(scenario: Scenario | None = None) -> dict:
-    """:data:`TUNABLE` plus, for ``scenario``'s plant (default the cart-pole), ``plant.<key>``
-    and ``nominal.<key>`` for every parameter, ``controller.input_weight`` and
-    ``controller.state_weight[j]`` for every state, and ``<estimator>.<gain>`` for every gain of
-    the rival estimators (:mod:`jaxftc.estimators`). A target ``(field, None)`` is a leaf of
-    :class:`~jaxftc.LoopParams` itself, ``(field, j)`` entry ``j`` of an array leaf, ``(field,
-    (name, gain))`` a gain of ``LoopParams.estimators[name]``."""
+def tunable(scenario: Scenario | None = None) -> dict[str, name_table.Name]:
+    """Every tunable name for ``scenario``'s plant (default the cart-pole), with its entry of
+    the name table (:mod:`jaxftc.names`: the leaf it writes and the follow rule): ``plant.<key>``
+    and ``nominal.<key>`` for every parameter, the plant friction's coefficients, the
+    estimators' gains (``filter.*``, ``compensator.model_*``, ``<estimator>.<gain>``: every
+    registered estimator's), ``controller.input_weight`` and ``controller.state_weight[j]``
+    for every state. Offsets (any sign) and the friction's sign smoothing are not."""
     scenario = scenario or Scenario()
-    plant = scenario.plant_model
-    out = dict(TUNABLE)
-    for name in estimators.names():
-        for g in estimators.get(name).gains:
-            out[f"{name}.{g.name}"] = ((("estimators", (name, g.name)),), ())
-    for k in plant.parameter_names:
-        out[f"plant.{k}"] = ((("plant", k),), ())
-        out[f"nominal.{k}"] = ((("nominal", k),), ())
-    out["controller.input_weight"] = ((("input_weight", None),), ())
-    for j in range(plant.n_states):
-        out[f"controller.state_weight[{j}]"] = ((("state_weight", j),), ())
-    return out
+    sections = (*_LOOP_SECTIONS, *(estimators.get(k).scenario_section for k in estimators.kinds()))
+    out = {}
+    for key, entry in name_table.table(scenario.plant_model).items():
+        if (
+            ":" in key
+            or entry.path is None
+            or entry.support == "real"
+            or key in _NOT_TUNED
+            or key in _REFUSED
+            or entry.section not in sections
+        ):
+            continue
+        out[key] = entry
+    rank = ["filter", "friction", "compensator", *estimators.names(), "plant", "nominal"]
+    return dict(sorted(out.items(), key=lambda kv: _rank(rank, kv[1].section)))
 
 
-REDESIGN = ("nominal", "state_weight", "input_weight")
-"""LoopParams fields after whose change the LQR gain is recomputed."""
+def _rank(order: list, section: str) -> int:
+    return order.index(section) if section in order else len(order)
+
+
+def __getattr__(name: str):
+    if name == "TUNABLE":  # the names that are neither the plant's own nor a channel estimator's
+        per_plant = ("plant.", "nominal.", "controller.")
+        own = estimators.names()
+        return {
+            k: v
+            for k, v in tunable().items()
+            if not k.startswith(per_plant) and k.split(".")[0] not in own
+        }
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def expand(names: Sequence[str], scenario: Scenario | None = None) -> list[str]:
@@ -153,24 +140,9 @@ def canonical(name: str, field: str = "tuning.params", scenario: Scenario | None
 
 
 def scenario_value(scenario: Scenario, name: str) -> float:
-    """The value of tunable ``name`` in ``scenario``, resolving "follow" defaults as build does."""
-    section, key = name.split(".")
-    if key.endswith("]"):  # controller.state_weight[j]
-        key, j = key[:-1].split("[")
-        return float(getattr(getattr(scenario, section), key)[int(j)])
-    value = getattr(getattr(scenario, section), key)
-    if value is None and section in estimators.names():  # derived at build
-        from jaxftc.rollout import estimator_gains
-
-        return float(estimator_gains(scenario)[section][key])
-    if value is None:  # compensator.model_*: follows the filter or the plant friction
-        follows = {
-            "model_coulomb": scenario.friction.coulomb,
-            "model_viscous": scenario.friction.viscous,
-            "model_bandwidth": scenario.filter.bandwidth,
-        }
-        value = follows[key]
-    return float(value)
+    """The value of tunable ``name`` in ``scenario``, resolving "follow" defaults as build does
+    (:func:`jaxftc.names.value`)."""
+    return name_table.value(scenario, name)
 
 
 @dataclass(frozen=True)
@@ -181,14 +153,17 @@ class Parameter:
         name: scenario name (``section.key``).
         initial: starting value (the scenario's, projected into the bounds), SI units.
         low, high: bounds, ``0 < low < high``, SI units.
-        targets: the ``(LoopParams field, sub-field)`` leaves it writes.
+        targets: the paths of the loop leaves it writes (:mod:`jaxftc.names`): its own and
+            those that follow it in the scenario.
+        redesign: the LQR gain depends on it.
     """
 
     name: str
     initial: float
     low: float
     high: float
-    targets: tuple[tuple[str, str], ...]
+    targets: tuple[tuple, ...]
+    redesign: bool = False
 
     @property
     def label(self) -> str:
@@ -236,29 +211,16 @@ class ParameterSet:
             values: ``(n,)`` parameter values in SI units, in :attr:`names` order.
         """
         params = loop.params
-        changes: dict[str, object] = {}
         for i, p in enumerate(self.parameters):
-            for field, sub in p.targets:
-                group = changes.get(field, getattr(params, field))
-                if sub is None:  # a leaf of LoopParams itself
-                    changes[field] = jnp.asarray(values[i], group.dtype)
-                elif isinstance(sub, int):  # entry of an array leaf
-                    changes[field] = group.at[sub].set(jnp.asarray(values[i], group.dtype))
-                elif isinstance(sub, tuple):  # a gain of a rival estimator
-                    name, gain = sub
-                    gains = group[name]
-                    value = jnp.asarray(values[i], getattr(gains, gain).dtype)
-                    changes[field] = {**group, name: gains._replace(**{gain: value})}
-                else:
-                    leaf = getattr(group, sub)
-                    changes[field] = group._replace(**{sub: jnp.asarray(values[i], leaf.dtype)})
-        new = loop.replace(**changes)
+            for path in p.targets:
+                params = name_table.write(params, path, values[i])
+        new = ClosedLoop(loop.config, params)
         return new.redesign() if self.redesigns else new
 
     @property
     def redesigns(self) -> bool:
         """Whether a tuned parameter moves the LQR design (controller weights, nominal model)."""
-        return any(field in REDESIGN for p in self.parameters for field, _ in p.targets)
+        return any(p.redesign for p in self.parameters)
 
     def scenario_overrides(self, scenario: Scenario, values) -> dict[str, object]:
         """``{scenario field: value}`` for :meth:`jaxftc.Scenario.with_overrides`, with the
@@ -328,15 +290,17 @@ def resolve(
                 "(it is optimised in log space)"
             )
         low, high = given.get(name, (value / bound_factor, value * bound_factor))
-        always, follow = table[name]
-        targets = list(always)
-        for field, sub, unset in follow:
-            # A follower that is tuned itself is written by its own entry, not this one.
-            if getattr(scenario.compensator, unset) is None and f"compensator.{unset}" not in canon:
-                targets.append((field, sub))
+        entry = table[name]
+        # A follower that is tuned itself is written by its own entry, not this one.
+        targets = (entry.path, *(f.path for f in name_table.followers(scenario, name, canon)))
         out.append(
             Parameter(
-                name, float(np.clip(value, low, high)), float(low), float(high), tuple(targets)
+                name,
+                float(np.clip(value, low, high)),
+                float(low),
+                float(high),
+                targets,
+                entry.redesign,
             )
         )
     return ParameterSet(tuple(out))

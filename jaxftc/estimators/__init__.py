@@ -1,45 +1,158 @@
-"""Friction estimators on the NLGA decoupled channel, beside the paper's adaptive filter.
+"""Friction estimators: every compensator of the loop, one protocol, one registry.
 
-Each reads the channel ``dy/dt = M1 f + M2`` of the plant's NLGA design (so it works on every
-plant) and is selected by ``compensator.kind``; its gains are the scenario section named after it
-(``[eso] observer_bandwidth = ...``). See :mod:`jaxftc.estimators.base` for the interface and
-docs/model.md ("Rival estimators") for the equations and the default gains.
+Selected by ``compensator.kind``. The shipped ones, in registry (and selector) order:
 
+- ``none``: no compensation; ``oracle``: the true friction, an unbuildable reference
+  (:mod:`.references`).
+- ``nlga``: the paper's NLGA adaptive filter, gains in ``[filter]`` (:mod:`.nlga_filter`).
+- ``model``: the model-based Coulomb + viscous compensator, gains ``[compensator] model_*``
+  (:mod:`.model`).
 - ``eso``: linear extended state observer (Han; Gao 2003), :mod:`.eso`.
 - ``dob``: disturbance observer, nominal inverse + first-order Q filter (Ohnishi), :mod:`.dob`.
 - ``kalman``: Kalman filter with a random-walk friction state, :mod:`.kalman`.
 - ``super_twisting``: Levant's super-twisting sliding-mode observer, :mod:`.super_twisting`.
+
+The channel estimators read the channel ``dy/dt = M1 f + M2`` of the plant's NLGA design (so
+they work on every plant); their gains are the scenario section named after them
+(``[eso] observer_bandwidth = ...``). See :mod:`jaxftc.estimators.base` for the protocol and
+docs/model.md ("Rival estimators") for the equations and the default gains. A user's estimator
+is one subclass of :class:`Estimator` passed to :func:`register`: the scenario, the
+compensator kinds, ``jaxftc compare``'s default list and the plots then know it.
 """
 
 from __future__ import annotations
 
 import functools
+import zlib
 
+from .base import Channel as Channel
 from .base import Estimator as Estimator
 from .base import Gain as Gain
+from .base import Sample as Sample
 from .dob import DisturbanceObserver as DisturbanceObserver
 from .eso import ExtendedStateObserver as ExtendedStateObserver
 from .kalman import KalmanFilter as KalmanFilter
+from .model import ModelCompensator as ModelCompensator
+from .nlga_filter import NLGAFilter as NLGAFilter
+from .references import NoCompensation as NoCompensation
+from .references import Oracle as Oracle
 from .super_twisting import SuperTwistingObserver as SuperTwistingObserver
 
 COMPARABLE_BANDWIDTH = 12.0
 """rad/s: the bandwidth at which the default gains are set, the NLGA filter's at the paper's
 gains (once converged its estimate follows ``f_hat' = beta (f - f_hat)``, beta = 12 1/s)."""
 
-_REGISTRY: dict[str, Estimator] = {
-    e.name: e
-    for e in (
-        ExtendedStateObserver(),
-        DisturbanceObserver(),
-        KalmanFilter(),
-        SuperTwistingObserver(),
-    )
-}
+PAPER = ("none", "nlga", "model", "oracle")
+"""The paper's compensators: none, the NLGA filter, the model-based one, the true friction."""
+
+_REGISTRY: dict[str, Estimator] = {}
+SHIPPED = (*PAPER, "eso", "dob", "kalman", "super_twisting")
+
+_RUNS = ("selected", "always", "never")
+_PALETTE = ("C8", "C9", "k", "m", "y", "c")
+
+
+def register(estimator: Estimator) -> Estimator:
+    """Make ``estimator`` selectable by its name (``compensator.kind``); returns it.
+
+    Its gains become the scenario section :attr:`Estimator.section` (default: its name), it
+    joins the compensator kinds (after the ones already registered: a selector built before
+    has fewer entries), and the tools list it. Re-registering an equal estimator is a no-op;
+    registering another object under a shipped name is refused.
+
+    Raises:
+        TypeError: not an :class:`Estimator` instance.
+        ValueError: a taken or malformed name, ``Params`` fields that are not the gains' names,
+            an unknown ``runs``.
+    """
+    if not isinstance(estimator, Estimator):
+        raise TypeError(f"{estimator!r} is not a jaxftc.estimators.Estimator instance")
+    name = getattr(type(estimator), "name", None)
+    if not (isinstance(name, str) and name.isidentifier() and name.islower()):
+        raise ValueError(f"estimator name {name!r}: must be a lower-case Python identifier")
+    current = _REGISTRY.get(name)
+    if current is not None and current != estimator and name in SHIPPED:
+        raise ValueError(f"estimator name {name!r} is taken by a shipped estimator")
+    gain_names = tuple(g.name for g in estimator.gains)
+    fields = tuple(getattr(estimator.Params, "_fields", ()))
+    if fields != gain_names:
+        raise ValueError(
+            f"estimator {name!r}: Params fields {fields} must be the gains' names {gain_names}"
+        )
+    if estimator.runs not in _RUNS:
+        raise ValueError(f"estimator {name!r}: runs = {estimator.runs!r} is not one of {_RUNS}")
+    _REGISTRY[name] = estimator
+    _sections.cache_clear()
+    return estimator
+
+
+def unregister(name: str) -> None:
+    """Forget a user's estimator ``name`` (a shipped one cannot be removed).
+
+    Raises:
+        KeyError: an unknown name. ValueError: a shipped estimator.
+    """
+    if name in SHIPPED:
+        raise ValueError(f"estimator {name!r} is shipped with jaxftc and cannot be unregistered")
+    get(name)
+    del _REGISTRY[name]
+    _sections.cache_clear()
+
+
+def kinds() -> tuple[str, ...]:
+    """Names of every registered estimator (the ``compensator.kind`` values), in selector
+    order: the paper's four, the shipped rivals, then a user's in registration order."""
+    return tuple(_REGISTRY)
 
 
 def names() -> tuple[str, ...]:
-    """Names of the shipped rival estimators (the ``compensator.kind`` values)."""
-    return tuple(_REGISTRY)
+    """The estimators whose gains are a scenario section of their own name (``[eso]``) and
+    sit in ``LoopParams.estimators``: the rival channel estimators and a user's."""
+    return own_sections()
+
+
+def selected() -> tuple[str, ...]:
+    """The estimators a loop compiles in only when a compensator selects them (the rival
+    channel estimators and a user's): ``runs == "selected"``."""
+    return tuple(k for k, e in _REGISTRY.items() if e.runs == "selected")
+
+
+def buildable() -> tuple[str, ...]:
+    """The estimators a controller can run (all but ``none`` and ``oracle``)."""
+    return tuple(k for k, e in _REGISTRY.items() if e.buildable and e.runs != "never")
+
+
+def own_sections() -> tuple[str, ...]:
+    """Estimators whose gains are a scenario section of their own name, whose ``Params`` sit
+    in ``LoopParams.estimators`` (the rivals and a user's), in registry order."""
+    return tuple(
+        k
+        for k, e in _REGISTRY.items()
+        if e.params_field is None and e.section is None and e.gains and e.runs != "never"
+    )
+
+
+@functools.cache
+def _sections() -> dict[str, tuple[str, ...]]:
+    out: dict[str, list[str]] = {}
+    for k, e in _REGISTRY.items():
+        if e.gains:
+            out.setdefault(e.scenario_section, []).append(k)
+    return {s: tuple(v) for s, v in out.items()}
+
+
+def in_section(section: str) -> tuple[str, ...]:
+    """The estimators whose gains live in scenario section ``section``."""
+    return _sections().get(section, ())
+
+
+def color(name: str) -> str:
+    """Matplotlib colour of estimator ``name``'s curves: its own, else one picked from the
+    name (the same in every figure), also for a name that is not registered."""
+    e = _REGISTRY.get(name)
+    if e is not None and e.color:
+        return e.color
+    return _PALETTE[zlib.crc32(name.encode()) % len(_PALETTE)]
 
 
 def check_channel(name: str, plant, nominal) -> None:
@@ -107,5 +220,18 @@ def get(name: str) -> Estimator:
     """
     try:
         return _REGISTRY[name]
-    except KeyError:
+    except (KeyError, TypeError):
         raise KeyError(f"unknown estimator {name!r} (known: {', '.join(_REGISTRY)})") from None
+
+
+for _estimator in (
+    NoCompensation(),
+    NLGAFilter(),
+    ModelCompensator(),
+    Oracle(),
+    ExtendedStateObserver(),
+    DisturbanceObserver(),
+    KalmanFilter(),
+    SuperTwistingObserver(),
+):
+    register(_estimator)

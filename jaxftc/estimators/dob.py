@@ -97,6 +97,8 @@ class DisturbanceObserver(Estimator):
     divides_by_m1 = True
 
     name = "dob"
+    color = "C4"
+    doc = "disturbance observer, nominal inverse + first-order Q filter"
     gains = (
         Gain(
             "q_bandwidth",

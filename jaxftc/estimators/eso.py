@@ -123,6 +123,8 @@ class ExtendedStateObserver(Estimator):
     divides_by_m1 = True
 
     name = "eso"
+    color = "C1"
+    doc = "linear extended state observer (Han; Gao 2003)"
     gains = (
         Gain(
             "observer_bandwidth",

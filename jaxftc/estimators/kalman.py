@@ -46,7 +46,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from .base import Estimator, Gain
+from .base import Channel, Estimator, Gain, round4
 
 
 class KalmanParams(NamedTuple):
@@ -106,6 +106,8 @@ class KalmanFilter(Estimator):
     """Time-varying Kalman filter on ``[y; f]`` with a random-walk fault (module docstring)."""
 
     name = "kalman"
+    color = "C5"
+    doc = "Kalman filter with a random-walk friction state"
     gains = (
         Gain(
             "friction_intensity",
@@ -120,6 +122,7 @@ class KalmanFilter(Estimator):
             "(output unit)^2/s",
             "q_y: intensity of the process noise on the output (unmodelled drift of y)",
             nonnegative=True,
+            tuned=False,
         ),
         Gain(
             "output_noise",
@@ -127,15 +130,33 @@ class KalmanFilter(Estimator):
             "(output unit)^2",
             "r: variance of one output sample, from the measurement noise "
             "(r = sum_i (d xbar / d x_i)^2 sigma_i^2)",
+            tuned=False,  # the steady gain depends on q_f / r alone: q_f is tuned
         ),
         Gain(
             "initial_friction_variance",
             None,
             "N^2",
             "P_f(0): variance of the fault before the first sample (f_hat starts at 0)",
+            tuned=False,
         ),
     )
     Params = KalmanParams
+
+    def derive(self, gains: dict, channel: Channel) -> dict:
+        """``output_noise``: the measurement noise seen in ``y``; ``friction_intensity``: a
+        Butterworth estimate at the comparable bandwidth
+        (:func:`friction_intensity_for_bandwidth`); ``initial_friction_variance``: ``F^2``."""
+        gains = dict(gains)
+        if gains["output_noise"] is None:
+            gains["output_noise"] = round4(channel.output_noise)
+        if gains["friction_intensity"] is None:
+            q = friction_intensity_for_bandwidth(
+                channel.bandwidth, channel.m1, gains["output_noise"], channel.sample_time
+            )
+            gains["friction_intensity"] = round4(float(q))
+        if gains["initial_friction_variance"] is None:
+            gains["initial_friction_variance"] = round4(channel.force**2)
+        return gains
 
     def coefficients(self, params: KalmanParams, sample_time: Array) -> KalmanCoefficients:
         """Per-rollout constants at sample time ``T`` (s)."""

@@ -43,12 +43,13 @@ First sample: ``y_hat = y_0`` (no output error to start), ``nu = 0``. ``f_hat`` 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
-from .base import Estimator, Gain
+from .base import Channel, Estimator, Gain, round4
 
 #: Levant's rule: k1 = PROPORTIONAL_RULE sqrt(L), k2 = INTEGRAL_RULE L.
 PROPORTIONAL_RULE = 1.5
@@ -104,6 +105,8 @@ class SuperTwistingObserver(Estimator):
     divides_by_m1 = True
 
     name = "super_twisting"
+    color = "C6"
+    doc = "super-twisting sliding-mode observer (Levant)"
     gains = (
         Gain(
             "derivative_bound",
@@ -122,6 +125,17 @@ class SuperTwistingObserver(Estimator):
         ),
     )
     Params = SuperTwistingParams
+
+    def derive(self, gains: dict, channel: Channel) -> dict:
+        """``derivative_bound``: ``L = w |M1(x0)| F`` (the channel's fault term may sweep the
+        breakaway force in ``1/w`` s); ``smoothing``: ``sqrt(r)``, a boundary layer as wide as
+        the noise in ``y``."""
+        gains = dict(gains)
+        if gains["derivative_bound"] is None:
+            gains["derivative_bound"] = round4(channel.bandwidth * channel.m1 * channel.force)
+        if gains["smoothing"] is None:
+            gains["smoothing"] = round4(math.sqrt(channel.output_noise))
+        return gains
 
     def coefficients(
         self, params: SuperTwistingParams, sample_time: Array
