@@ -18,8 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from jaxftc import layout
-from jaxftc.commandline import (
+from jaxftc.cli import layout
+from jaxftc.cli.commandline import (
     ArgumentParser,
     add_scenario_options,
     enable_dtype,
@@ -27,7 +27,7 @@ from jaxftc.commandline import (
     output_directory,
     tool_sections,
 )
-from jaxftc.commandline import run as run_cli
+from jaxftc.cli.commandline import run as run_cli
 
 DEFAULT_OUT = "out/compare"
 
@@ -79,7 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="processes sharing the jobs, one pinned to each core (default: one per usable "
         "core on a CPU-only JAX, else 1; 1: this process only)",
     )
-    # A process started by another to share its jobs (jaxftc.layout).
+    # A process started by another to share its jobs (jaxftc.cli.layout).
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
 
 
@@ -224,7 +224,7 @@ def worker_argv(args, directory: str, worker: int) -> list[str]:
 
 def command(args) -> int:
     """Validate, then run. By default the jobs are shared by one pinned process per usable
-    core (:mod:`jaxftc.layout`; this one is the first and writes the leaderboard): started
+    core (:mod:`jaxftc.cli.layout`; this one is the first and writes the leaderboard): started
     here, each claims whole jobs (a tuning, a Monte Carlo) through files in ``DIR/claims``."""
     if args.worker is not None:
         layout.pin_worker()

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxftc.provenance import atomic_write_bytes, write_json
+from jaxftc.cli.provenance import atomic_write_bytes, write_json
 
 from .config import REFERENCES, CompareConfig
 

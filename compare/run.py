@@ -21,7 +21,7 @@ Layout of ``DIR``::
     claims/<job>.claim              while a process computes the job (its pid)
 
 The jobs (a tuning; a Monte Carlo, which waits for its plant's tunings) are shared by the
-processes of the layout (:mod:`jaxftc.layout`; :func:`work`): each claims whole jobs through
+processes of the layout (:mod:`jaxftc.cli.layout`; :func:`work`): each claims whole jobs through
 ``claims/`` and the first one writes the leaderboard. A job's result depends on its inputs
 only, and every process runs the same one-device programs, so the layout changes no result.
 
@@ -44,8 +44,9 @@ from typing import Any, NamedTuple
 import jax
 
 import jaxftc
-from jaxftc import ScenarioError, estimators, layout
-from jaxftc.provenance import atomic_write_bytes, record, write_json
+from jaxftc import ScenarioError, estimators
+from jaxftc.cli import layout
+from jaxftc.cli.provenance import atomic_write_bytes, record, write_json
 from jaxftc.rollout import estimator_gains
 from jaxftc.scenario import toml_value
 
@@ -233,7 +234,7 @@ class _Comparison:
             self.done(Job(job.plant, "tune", k)) for k in self.cfg.estimators
         )
 
-    # Claims: DIR/claims/<job>.claim (jaxftc.layout.claim), removed when the job is done;
+    # Claims: DIR/claims/<job>.claim (jaxftc.cli.layout.claim), removed when the job is done;
     # records: DIR/jobs/<job>.json, written when it is done.
     def _claim_path(self, job: Job) -> Path:
         return self.directory / "claims" / f"{job.name}.claim"
@@ -412,7 +413,7 @@ def compare(
         start_others: ``start_others(n)`` starts processes ``1 .. n - 1`` (each running
             :func:`work`), once this directory holds the comparison; returns an object with
             ``running()``, ``stop()`` and ``failures()``
-            (:class:`jaxftc.layout.LocalProcesses`). Without it the jobs run here.
+            (:class:`jaxftc.cli.layout.LocalProcesses`). Without it the jobs run here.
 
     Returns:
         The leaderboard (as in ``leaderboard.json``).

@@ -99,10 +99,10 @@ def _interrupted_while_importing(signum, frame):
     import os
 
     os.write(2, b"jaxftc: interrupted\n")
-    os._exit(130)  # jaxftc.commandline.EXIT_INTERRUPTED
+    os._exit(130)  # jaxftc.cli.commandline.EXIT_INTERRUPTED
 
 
-# A Ctrl-C while a command's modules are still importing (before jaxftc.commandline.run
+# A Ctrl-C while a command's modules are still importing (before jaxftc.cli.commandline.run
 # installs its handler) is one line and exit 130, not a KeyboardInterrupt traceback. Only in a
 # command's own process: a program that imports jaxftc keeps its own SIGINT handling.
 if _command_process():

@@ -27,8 +27,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxftc import layout
-from jaxftc.commandline import (
+from jaxftc.cli import layout
+from jaxftc.cli.commandline import (
     ArgumentParser,
     SafeInterrupts,
     add_scenario_options,
@@ -38,7 +38,7 @@ from jaxftc.commandline import (
     output_directory,
     tool_sections,
 )
-from jaxftc.commandline import run as run_cli
+from jaxftc.cli.commandline import run as run_cli
 
 from . import config as _config
 

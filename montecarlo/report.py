@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxftc.cli.provenance import atomic_write_bytes
 from jaxftc.distribution import friction_scale
-from jaxftc.provenance import atomic_write_bytes
 
 from . import stats
 from .config import MonteCarloConfig

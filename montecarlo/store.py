@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxftc import ScenarioError, layout
-from jaxftc.provenance import atomic_write_bytes
+from jaxftc import ScenarioError
+from jaxftc.cli import layout
+from jaxftc.cli.provenance import atomic_write_bytes
 
 from . import config as _config
 from .engine import ChunkResult
@@ -73,7 +74,7 @@ def chunks_left(directory: Path, n_chunks: int) -> int:
 
 def claim_chunk(directory: Path, k: int) -> bool:
     """Claim chunk ``k`` for this process: ``True`` when the chunk is not on disk and no other
-    process has claimed it (:func:`jaxftc.layout.claim`)."""
+    process has claimed it (:func:`jaxftc.cli.layout.claim`)."""
     done = chunk_path(directory, k)
     return layout.claim(done.with_suffix(".claim"), done.exists)
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 import jaxftc
 from jaxftc import ScenarioError
-from jaxftc.commandline import check_memory, input_file, output_directory
+from jaxftc.cli.commandline import check_memory, input_file, output_directory
 from montecarlo.config import from_tables
 from tuning.config import TuningConfig
 
@@ -237,7 +237,7 @@ def test_montecarlo_table_validates_or_raises_scenario_error(table):
     try:
         from_tables(jaxftc.Scenario(), table)
     except ScenarioError:
-        pass  # the CLIs print it on one line (jaxftc.commandline.run)
+        pass  # the CLIs print it on one line (jaxftc.cli.commandline.run)
 
 
 TUNING = {
@@ -257,7 +257,7 @@ def test_tuning_table_validates_or_raises_scenario_error(table):
     try:
         TuningConfig.from_table(table)
     except ScenarioError:
-        pass  # the CLIs print it on one line (jaxftc.commandline.run)
+        pass  # the CLIs print it on one line (jaxftc.cli.commandline.run)
 
 
 HUGE = 10**400  # a TOML integer: no limit on its size

@@ -18,7 +18,7 @@ SHORT = ["--set", "simulation.duration=1.0", "--set", "compensator.switch_on=0.5
 def test_scenario_command_prints_loadable_defaults(capsys):
     assert cli.main(["scenario"]) == 0
     text = capsys.readouterr().out
-    from jaxftc.commandline import tool_sections
+    from jaxftc.cli.commandline import tool_sections
 
     data = tomllib.loads(text)
     assert set(data) >= {"montecarlo", "tuning"}  # the tools' tables too
@@ -33,7 +33,7 @@ def test_every_command_reads_what_scenario_prints(plant, tmp_path, capsys):
     tools' with a comment naming their readers), and every command reads the file back to its
     defaults: each gets past the whole validation and stops at ``--out`` (an existing file),
     the last check before anything is built."""
-    from jaxftc.commandline import tool_entries, tool_sections
+    from jaxftc.cli.commandline import tool_entries, tool_sections
     from jaxftc.scenario import default, load
     from montecarlo.config import from_tables, same
     from tuning.config import TuningConfig

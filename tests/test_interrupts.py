@@ -305,7 +305,7 @@ def test_interrupted_while_importing_exits_130_with_one_line(command, tmp_path):
 
 SWALLOWED = """
 import signal, sys, weakref
-from jaxftc.commandline import run
+from jaxftc.cli.commandline import run
 class X:
     pass
 def command(_):

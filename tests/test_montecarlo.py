@@ -483,7 +483,7 @@ def test_per_step_noise_stream_statistics():
 
 
 def test_local_process_command_line_is_the_stored_run():
-    from jaxftc.commandline import ArgumentParser
+    from jaxftc.cli.commandline import ArgumentParser
 
     parser = ArgumentParser(prog="montecarlo")
     cli.add_arguments(parser)

@@ -13,8 +13,8 @@ import sys
 import numpy as np
 import pytest
 
-from jaxftc import layout
-from jaxftc.layout import SINGLE_KERNEL_LOOPS, WIDE_VECTORS
+from jaxftc.cli import layout
+from jaxftc.cli.layout import SINGLE_KERNEL_LOOPS, WIDE_VECTORS
 from montecarlo import store
 
 ARGS = [
@@ -157,7 +157,7 @@ def test_default_layout_is_a_process_per_core_and_matches_one(tmp_path, single):
 
 _PINNED_LATER = """
 import os, jax
-from jaxftc import layout
+from jaxftc.cli import layout
 layout.pin_first(now=False)
 jax.numpy.ones(3).block_until_ready()  # JAX starts its backend and thread pools
 cpus = layout.usable_cpus()

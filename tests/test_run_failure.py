@@ -10,7 +10,7 @@ import pytest
 
 import jaxftc
 from jaxftc import cli
-from jaxftc.commandline import EXIT_FAILED
+from jaxftc.cli.commandline import EXIT_FAILED
 
 
 class _Traj:
@@ -89,9 +89,9 @@ def test_simulate_exits_3_with_one_line_and_writes_its_outputs(overrides, words,
 def test_reproduce_failure_names_the_recorded_run_and_the_sweep():
     """``jaxftc reproduce``'s four recorded runs are checked as simulate's run (when and
     where); its seed sweep, which records nothing, by the metrics' flags."""
+    from jaxftc.cli.reproduce import _failure
     from jaxftc.compensators import KINDS
     from jaxftc.metrics import Metrics
-    from jaxftc.reproduce import _failure
 
     s = _scenario(**{"simulation.seed": 3})
     healthy = [[0.0, 0.0, 0.01 * k, 0.0] for k in range(6)]

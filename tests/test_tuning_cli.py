@@ -173,7 +173,7 @@ def test_failed_runs_exit_3_with_one_line_and_the_outputs_written(tmp_path, caps
 
 
 def test_tuned_toml_runs_in_jaxftc_simulate(tmp_path):
-    pytest.importorskip("jaxftc.plots")  # `jaxftc simulate` draws its plot with it
+    pytest.importorskip("jaxftc.cli.plots")  # `jaxftc simulate` draws its plot with it
     from jaxftc.cli import main as jaxftc_main
 
     out = tmp_path / "tune"

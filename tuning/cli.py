@@ -21,8 +21,8 @@ import json
 import sys
 from pathlib import Path
 
-from jaxftc import provenance
-from jaxftc.commandline import (
+from jaxftc.cli import provenance
+from jaxftc.cli.commandline import (
     EXIT_FAILED,
     ArgumentParser,
     SafeInterrupts,

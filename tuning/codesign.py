@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 
 import jaxftc
-from jaxftc.provenance import atomic_write_bytes, record, write_json
+from jaxftc.cli.provenance import atomic_write_bytes, record, write_json
 
 from .config import TuningConfig
 from .run import EFFORT_SHARE, default_smoothing, effort_weight, tune

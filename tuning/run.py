@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxftc import Scenario, build
+from jaxftc.cli.provenance import atomic_write_bytes, write_json
 from jaxftc.plants.base import stack
-from jaxftc.provenance import atomic_write_bytes, write_json
 
 from . import grid as grid_mod
 from . import objective as obj
@@ -317,7 +317,8 @@ def tune(
         resume: continue the run checkpointed in ``out`` (which must be this run: the same
             scenario, settings and distribution, else ``ScenarioError``).
         check_interrupt: called after each checkpoint is saved (and between the evaluations);
-            raises ``KeyboardInterrupt`` to stop there (:class:`jaxftc.commandline.SafeInterrupts`).
+            raises ``KeyboardInterrupt`` to stop there
+            (:class:`jaxftc.cli.commandline.SafeInterrupts`).
         inputs: the run's inputs as TOML, written as :data:`INPUTS` beside the checkpoint when
             its first step is saved (what ``jaxftc tune --resume DIR`` reads).
 

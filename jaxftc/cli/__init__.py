@@ -9,10 +9,10 @@ function, a tuple of names: ``simulate`` and ``reproduce`` accept and ignore the
 serves every command. Their default tables are the attribute ``defaults`` of that function,
 ``defaults(plant) -> {section: {key: value}}``, which ``jaxftc scenario`` prints after jaxftc's
 own (and ``reads``, a tuple, names a section of another tool that a tool also reads). jaxftc
-never imports those packages directly (:func:`~jaxftc.commandline.tool_commands`,
-:func:`~jaxftc.commandline.tool_sections`, :func:`~jaxftc.commandline.tool_defaults`).
+never imports those packages directly (:func:`~jaxftc.cli.commandline.tool_commands`,
+:func:`~jaxftc.cli.commandline.tool_sections`, :func:`~jaxftc.cli.commandline.tool_defaults`).
 
-Exit codes (the same for every command, tools included: :mod:`jaxftc.commandline`):
+Exit codes (the same for every command, tools included: :mod:`jaxftc.cli.commandline`):
 
 ==== =========================================================================================
 0    done
@@ -42,6 +42,8 @@ import sys
 import time
 from importlib import metadata
 
+from jaxftc.fields import printable
+
 from .commandline import (
     EXIT_FAILED,
     ArgumentParser,
@@ -58,12 +60,11 @@ from .commandline import (
     tool_sections,
     trajectory_bytes,
 )
-from .fields import printable
 
 
 def _cmd_scenario(args) -> int:
-    from . import plants
-    from .scenario import ScenarioError
+    from jaxftc import plants
+    from jaxftc.scenario import ScenarioError
 
     if args.plant not in plants.names():
         raise ScenarioError(
@@ -76,9 +77,9 @@ def _cmd_scenario(args) -> int:
 def scenario_text(plant: str) -> str:
     """What ``jaxftc scenario --plant PLANT`` prints: ``plant``'s default scenario (jaxftc's
     tables), then the default tables of the installed tools' sections
-    (:func:`~jaxftc.commandline.tool_defaults`), each after a comment line naming the commands
+    (:func:`~jaxftc.cli.commandline.tool_defaults`), each after a comment line naming the commands
     that read it. Every command reads the whole file (``--config``)."""
-    from .scenario import default
+    from jaxftc.scenario import default
 
     tools = tool_defaults(plant)
     names = ["simulate", "reproduce", *(name for name, _ in tool_entries(warn=False))]
@@ -116,9 +117,10 @@ def _cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
+    from jaxftc.rollout import build, rollout
+
     from . import plots
     from .provenance import record, write_json
-    from .rollout import build, rollout
 
     loop = build(scenario)
     key = jax.random.key(scenario.simulation.seed)
@@ -269,8 +271,8 @@ def _cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import plants
-    from .scenario import DEFAULT_PLANT
+    from jaxftc import plants
+    from jaxftc.scenario import DEFAULT_PLANT
 
     parser = ArgumentParser(
         prog="jaxftc",
@@ -322,14 +324,10 @@ def _version() -> str:
 
 def main(argv=None) -> int:
     """The ``jaxftc`` command; ``argv`` default: the command line (this process is then the
-    command: see :func:`~jaxftc.commandline.run`'s ``final``). Returns the exit code."""
+    command: see :func:`~jaxftc.cli.commandline.run`'s ``final``). Returns the exit code."""
 
     def command(argv):
         args = build_parser().parse_args(argv)
         return args.func(args)
 
     return run(command, argv, final=argv is None)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -67,7 +67,7 @@ def trajectory(traj, scenario, path) -> Path:
 
 def friction_models(friction_params, path, v_max=0.15, plant=None, offset=0.0) -> Path:
     """Paper Fig. 3: Stribeck (Eq. 16) and Coulomb+viscous (Eq. 17) against velocity."""
-    from . import friction
+    from jaxftc import friction
 
     v = np.linspace(-v_max, v_max, 4001)
     state = plant.states[plant.velocity_index] if plant is not None else None

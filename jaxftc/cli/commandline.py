@@ -23,7 +23,7 @@ from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
-from .fields import ScenarioError, _show, printable
+from jaxftc.fields import ScenarioError, _show, printable
 
 EXIT_USAGE = 2
 """Exit code of bad input: a bad option, scenario file or value (as argparse's own)."""
@@ -113,7 +113,7 @@ def add_scenario_options(parser: argparse.ArgumentParser) -> None:
 def load_scenario_args(args, extra_sections=()):
     """Validated ``(scenario, extras)`` from ``--config``/``--set`` (see :func:`scenario.load`);
     ``--config`` is checked first with :func:`input_file`."""
-    from .scenario import load
+    from jaxftc.scenario import load
 
     extra_sections = tuple(extra_sections)
     if args.config is not None:
@@ -431,14 +431,14 @@ _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 def toml_key(key: str) -> str:
     """``key`` as a TOML key: bare where it can be, else a quoted string."""
-    from .scenario import toml_value
+    from jaxftc.scenario import toml_value
 
     return key if _BARE_KEY.match(key) else toml_value(key)
 
 
 def toml_inline(value) -> str:
     """``value`` as a TOML value; a mapping as an inline table ``{ k = v, ... }``."""
-    from .scenario import toml_value
+    from jaxftc.scenario import toml_value
 
     if isinstance(value, dict):
         inner = ", ".join(f"{toml_key(str(k))} = {toml_inline(v)}" for k, v in value.items())
@@ -471,7 +471,7 @@ _at_quit: list[Callable[[], None]] = []
 def at_quit(func: Callable[[], None]) -> None:
     """Have ``func()`` run when an interrupt ends the process at once (:func:`_quit_interrupted`,
     which skips ``finally`` blocks): quick, and safe in a signal handler (it may run in one).
-    :class:`jaxftc.layout.LocalProcesses` uses it to pass the interrupt to the processes it
+    :class:`jaxftc.cli.layout.LocalProcesses` uses it to pass the interrupt to the processes it
     started, whichever way the first one ends."""
     _at_quit.append(func)
 
@@ -619,8 +619,8 @@ def run(func, args, final: bool = False) -> int:
         args: its argument.
         final: this process ends when ``run`` returns (a console script, ``argv`` from the
             command line): its loops are then compiled as single kernels, over 512-bit vectors
-            where the CPU has them (:func:`jaxftc.layout.single_kernel_loops`,
-            :func:`jaxftc.layout.wide_vectors`: process-wide XLA options), and a Ctrl-C
+            where the CPU has them (:func:`jaxftc.cli.layout.single_kernel_loops`,
+            :func:`jaxftc.cli.layout.wide_vectors`: process-wide XLA options), and a Ctrl-C
             during the interpreter's shutdown (JAX's exit handlers run for up to a second) also
             exits 130, instead of being ignored. Otherwise the previous SIGINT handler is
             restored and the process's XLA options are left as they are.
@@ -720,7 +720,7 @@ def _input_error(e: BaseException) -> bool:
     one)."""
     if isinstance(e, ScenarioError):
         return True
-    nlga = sys.modules.get(f"{__package__}.nlga")
+    nlga = sys.modules.get("jaxftc.nlga")
     return nlga is not None and isinstance(e, nlga.DesignError)
 
 

@@ -79,7 +79,7 @@ SINGLE_KERNEL_LOOPS = (
 dispatch of each step's kernels by the runtime, one thread per loop. The benchmarks' XLA mode
 ``fused-loop``: in the closed-loop benchmark the fastest one-device mode from B = 1 to a few
 hundred runs (10-40x at B = 1), about even at thousands; measured interleaved, 0.82x the Monte
-Carlo's chunks and 0.71x a short ``jaxftc tune``. :func:`jaxftc.commandline.run` sets it for
+Carlo's chunks and 0.71x a short ``jaxftc tune``. :func:`jaxftc.cli.commandline.run` sets it for
 every command run as a process."""
 
 
@@ -130,7 +130,7 @@ cart-pole rollout, counter noise): 0.70-0.85x the time per run-step from B = 64 
 dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), about even at B = 1; measured
 interleaved, 0.78x the 10,000-run Monte Carlo's chunks (median of 3 rounds). A rollout step is
 long chains of dependent element-wise operations, so twice the lanes per instruction is nearly
-twice the work per chain. :func:`jaxftc.commandline.run` sets it beside
+twice the work per chain. :func:`jaxftc.cli.commandline.run` sets it beside
 :data:`SINGLE_KERNEL_LOOPS` on CPUs with AVX-512 (:func:`has_avx512`)."""
 
 
@@ -236,7 +236,7 @@ def check_count(flag: str, n: int | None) -> None:
         return
     cpus = usable_cpus()
     if n < 1 or n > len(cpus):
-        from .scenario import ScenarioError
+        from jaxftc.scenario import ScenarioError
 
         raise ScenarioError(
             f"{flag} = {n}: must be an integer from 1 to {len(cpus)} "

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .compensators import KINDS
+from jaxftc.compensators import KINDS
 
 FILES = (
     "fig3_friction_models.png",
@@ -153,7 +153,7 @@ def _failure(trajs, metrics, sweep_m, scenario, n_seeds: int) -> dict | None:
         ``{"runs": {compensator: failure}, "sweep": {compensator: [failed seeds]}, "text"}``
         with only the failed entries; ``text`` is one line saying it.
     """
-    from .cli import run_failure
+    from . import run_failure
 
     runs = {}
     for j, kind in enumerate(KINDS):
@@ -202,10 +202,11 @@ def run(scenario, out: Path, n_seeds: int = 32, progress=None) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from jaxftc.rollout import build, rollout, rollout_metrics
+
     from . import plots
     from .provenance import record as provenance
     from .provenance import write_json
-    from .rollout import build, rollout, rollout_metrics
 
     say = progress or (lambda msg: None)
     loop = build(scenario)
@@ -323,7 +324,7 @@ def main(args) -> int:
 
     scenario, _ = load_scenario_args(args, tool_sections())
     if args.seeds < 2:
-        from .scenario import ScenarioError
+        from jaxftc.scenario import ScenarioError
 
         raise ScenarioError(f"--seeds = {args.seeds}: must be >= 2")
     recorded = trajectory_bytes(scenario, loops=len(KINDS))
