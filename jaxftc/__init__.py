@@ -28,6 +28,7 @@ _NAMES = {
     "rollout_metrics": ("rollout", "rollout_metrics"),
     "rollout_estimate_error": ("rollout", "rollout_estimate_error"),
     "simulate": ("rollout", "simulate"),
+    "run_failure": ("failure", "run_failure"),
     "Scenario": ("scenario", "Scenario"),
     "ScenarioError": ("fields", "ScenarioError"),
     "default_scenario": ("scenario", "default"),

@@ -30,12 +30,12 @@ def _scenario(**overrides):
 
 def test_a_healthy_run_has_no_failure():
     state = [[0.0, 0.0, 0.01 * k, 0.0] for k in range(6)]
-    assert cli.run_failure(_Traj(state), _Metrics(), _scenario()) is None
+    assert jaxftc.run_failure(_Traj(state), _Metrics(), _scenario()) is None
 
 
 def test_a_non_finite_step_is_the_first_sample_of_the_frozen_state():
     state = [[0.0, 0.0, 0.0, 0.0], [0.1, 0, 0.2, 0], [0.3, 0, 0.5, 0]] + [[0.3, 0, 0.5, 0]] * 3
-    f = cli.run_failure(_Traj(state), _Metrics(nonfinite=True), _scenario())
+    f = jaxftc.run_failure(_Traj(state), _Metrics(nonfinite=True), _scenario())
     assert f["reason"] == "nonfinite" and f["time_s"] == 1.0
     assert f["state"] == [0.3, 0.0, 0.5, 0.0]
     assert "went non-finite in the step from t = 1 s to 1.5 s" in f["text"]
@@ -45,7 +45,7 @@ def test_a_non_finite_step_is_the_first_sample_of_the_frozen_state():
 def test_divergence_past_the_scenario_limit():
     s = _scenario(**{"simulation.state_limit": [math.inf, math.inf, 0.3, math.inf]})
     state = [[0, 0, 0.1, 0], [0, 0, 0.2, 0], [0, 0, 0.35, 0], [0, 0, 0.35, 0]]
-    f = cli.run_failure(_Traj(state), _Metrics(diverged=True), s)
+    f = jaxftc.run_failure(_Traj(state), _Metrics(diverged=True), s)
     assert f["reason"] == "diverged" and f["time_s"] == 1.0
     assert "|pole_angle| = 0.35 rad > 0.3 rad, simulation.state_limit" in f["text"]
 
@@ -54,11 +54,11 @@ def test_divergence_past_the_plants_limit_where_the_scenario_sets_none():
     """The cart-pole's divergence_limits (5 m, 1 rad; the Monte Carlo's) apply where
     simulation.state_limit is inf; a finite state_limit replaces them."""
     state = [[0, 0, 0.5, 0], [0, 0, 1.2, 0], [0, 0, 3.0, 0]]
-    f = cli.run_failure(_Traj(state), _Metrics(), _scenario())
+    f = jaxftc.run_failure(_Traj(state), _Metrics(), _scenario())
     assert f["reason"] == "diverged" and f["time_s"] == 0.5
     assert "|pole_angle| = 1.2 rad > 1 rad, the plant's divergence limit" in f["text"]
     wide = _scenario(**{"simulation.state_limit": [10.0, math.inf, 10.0, math.inf]})
-    assert cli.run_failure(_Traj(state), _Metrics(), wide) is None
+    assert jaxftc.run_failure(_Traj(state), _Metrics(), wide) is None
 
 
 SHORT = ["--set", "simulation.duration=0.5", "--set", "compensator.switch_on=0.25"]

@@ -39,7 +39,7 @@ import numpy as np
 
 from jaxftc import Scenario, build
 from jaxftc.cli.provenance import atomic_write_bytes, write_json
-from jaxftc.plants.base import stack
+from jaxftc.plants import stack
 
 from . import grid as grid_mod
 from . import objective as obj
@@ -266,8 +266,7 @@ def _failed(metrics) -> np.ndarray:
 def _when_and_where(objective, values, loop, keys, index: int, scenario: Scenario) -> str:
     """One line on run ``index`` of a batch: when and where it failed (the run recorded again:
     same draw and noise as in the objective, :func:`tuning.objective.run_metrics`)."""
-    from jaxftc import rollout
-    from jaxftc.cli import run_failure
+    from jaxftc import rollout, run_failure
     from jaxftc.distribution import sample
 
     key = keys[index]

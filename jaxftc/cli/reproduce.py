@@ -146,14 +146,14 @@ def _failure(trajs, metrics, sweep_m, scenario, n_seeds: int) -> dict | None:
     """Which runs failed (non-finite, or past a divergence limit), or ``None``.
 
     The four recorded runs are checked as ``jaxftc simulate`` checks its run
-    (:func:`jaxftc.cli.run_failure`: when and where); the seed sweep, which records no
+    (:func:`jaxftc.run_failure`: when and where); the seed sweep, which records no
     trajectory, by its metrics' ``nonfinite`` and ``diverged`` flags.
 
     Returns:
         ``{"runs": {compensator: failure}, "sweep": {compensator: [failed seeds]}, "text"}``
         with only the failed entries; ``text`` is one line saying it.
     """
-    from . import run_failure
+    from jaxftc import run_failure
 
     runs = {}
     for j, kind in enumerate(KINDS):

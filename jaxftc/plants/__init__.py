@@ -9,6 +9,7 @@ from __future__ import annotations
 from .base import Parameter as Parameter
 from .base import Plant as Plant
 from .base import State as State
+from .base import stack as stack
 from .cart_pole import CartPole as CartPole
 from .linear_axis import LinearAxis as LinearAxis
 from .two_mass import TwoMass as TwoMass

@@ -194,5 +194,7 @@ def uniform(low: float, high: float, relative: bool = True) -> dict:
 
 
 def stack(fields) -> Array:
-    """A tuple of scalars as one array (for the design checks and tests)."""
+    """A plant's fields (a tuple of ``n`` scalars or arrays of one shape, as
+    :meth:`Plant.input_field` returns them) as one array of shape ``(n, *shape)``, the fields
+    broadcast together."""
     return jnp.stack(jnp.broadcast_arrays(*fields))
