@@ -7,6 +7,8 @@ and its estimate is added to a state-feedback (LQR) controller. Plants: :mod:`ja
 
 The names below are imported on first use (PEP 562), so that ``import jaxftc`` and a command
 line refusing bad input do not pay for JAX, python-control and matplotlib until they are needed.
+Importing the library changes nothing in the process (no signal handler, no plotting backend);
+the command lines built on it are :mod:`jaxftc.cli`.
 """
 
 import sys as _sys
@@ -73,43 +75,3 @@ class _Package(_types.ModuleType):
 
 
 _sys.modules[__name__].__class__ = _Package
-
-
-def _command_process() -> bool:
-    """Whether this process is one of the command lines built on jaxftc (the ``jaxftc``
-    console script, or ``python -m`` one of their modules), not a Python program using it."""
-    import os
-
-    if os.path.basename(_sys.argv[0] if _sys.argv else "") == "jaxftc":
-        return True
-    argv = iter(list(getattr(_sys, "orig_argv", ()))[1:])
-    modules = {"jaxftc", "jaxftc.cli", "montecarlo", "montecarlo.cli", "tuning", "tuning.cli"}
-    for a in argv:  # the interpreter's options, up to the module or script
-        if a == "-m":
-            return next(argv, None) in modules
-        if a.startswith("-m"):
-            return a[2:] in modules
-        if a in ("-X", "-W"):
-            next(argv, None)
-        elif not a.startswith("-") or a.startswith("-c"):
-            return False
-    return False
-
-
-def _interrupted_while_importing(signum, frame):
-    import os
-
-    os.write(2, b"jaxftc: interrupted\n")
-    os._exit(130)  # jaxftc.cli.commandline.EXIT_INTERRUPTED
-
-
-# A Ctrl-C while a command's modules are still importing (before jaxftc.cli.commandline.run
-# installs its handler) is one line and exit 130, not a KeyboardInterrupt traceback. Only in a
-# command's own process: a program that imports jaxftc keeps its own SIGINT handling.
-if _command_process():
-    import signal as _signal
-    import threading as _threading
-
-    if _threading.current_thread() is _threading.main_thread():
-        if _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler:
-            _signal.signal(_signal.SIGINT, _interrupted_while_importing)

@@ -12,7 +12,9 @@ directory, atomic chunk files, resume), :mod:`~montecarlo.stats` (intervals),
 :mod:`~montecarlo.report` (CSV, summary, plots), :mod:`~montecarlo.runner`.
 """
 
-import jaxftc  # noqa: F401  (first: its import-time Ctrl-C handler covers python -m montecarlo)
+# First: in ``python -m montecarlo`` a Ctrl-C while the modules below import (JAX) is then one
+# line and exit code 130 (jaxftc.cli.interrupts.quit_while_importing).
+import jaxftc.cli  # noqa: F401
 
 from .config import MonteCarloConfig as MonteCarloConfig
 from .config import from_tables as from_tables

@@ -10,9 +10,10 @@ The names below are imported on first use (PEP 562): loading the ``tune`` comman
 point, :mod:`tuning.cli`) does not import JAX, optax or matplotlib.
 """
 
-# jaxftc first (it imports nothing heavy): in a command's process (``python -m tuning``) it
-# makes a Ctrl-C during the imports one line and exit 130, from here on.
-import jaxftc as _jaxftc  # noqa: F401
+# First (it imports nothing heavy): in a command's process (``python -m tuning``) it makes a
+# Ctrl-C during the imports one line and exit code 130, from here on
+# (jaxftc.cli.interrupts.quit_while_importing).
+import jaxftc.cli as _cli  # noqa: F401
 
 _NAMES = {
     "TERMS": ("config", "TERMS"),

@@ -1,12 +1,22 @@
-"""The ``jaxftc`` console script.
+"""The commands built on the jaxftc library, and the ``jaxftc`` console script.
+
+The library (:mod:`jaxftc`) simulates and designs; this package is the layer above it that the
+commands share: the parser, exit codes and one-line errors (:mod:`~jaxftc.cli.commandline`),
+Ctrl-C (:mod:`~jaxftc.cli.interrupts`), the local process layout (:mod:`~jaxftc.cli.layout`),
+the record written next to every output (:mod:`~jaxftc.cli.provenance`), ``jaxftc reproduce``
+(:mod:`~jaxftc.cli.reproduce`) and the figures (:mod:`~jaxftc.cli.plots`, drawn with
+matplotlib's Agg backend). Importing it in a command's own process makes a Ctrl-C during the
+imports one line and exit code 130 (:func:`~jaxftc.cli.interrupts.quit_while_importing`); a
+program that imports it keeps its own SIGINT handling.
 
 Subcommands of jaxftc itself: ``simulate``, ``reproduce``, ``scenario``. Tools built on jaxftc
-(``montecarlo``, ``tuning``) add theirs through the ``jaxftc.commands`` entry-point group: each
-entry point names a function ``add_parser(subparsers)`` that adds a subparser and sets
-``func(args) -> int`` as its default. The scenario sections a tool owns (tables of the same TOML
-that jaxftc does not read, like ``[montecarlo]``) are the attribute ``sections`` of that
-function, a tuple of names: ``simulate`` and ``reproduce`` accept and ignore them, so one file
-serves every command. Their default tables are the attribute ``defaults`` of that function,
+(``montecarlo``, ``tune``, ``compare``) add theirs through the
+``jaxftc.commands`` entry-point group: each entry point names a function
+``add_parser(subparsers)`` that adds a subparser and sets ``func(args) -> int`` as its default.
+The scenario sections a tool owns (tables of the same TOML that jaxftc does not read, like
+``[montecarlo]``) are the attribute ``sections`` of that function, a tuple of names:
+``simulate`` and ``reproduce`` accept and ignore them, so one file serves every command. Their
+default tables are the attribute ``defaults`` of that function,
 ``defaults(plant) -> {section: {key: value}}``, which ``jaxftc scenario`` prints after jaxftc's
 own (and ``reads``, a tuple, names a section of another tool that a tool also reads). jaxftc
 never imports those packages directly (:func:`~jaxftc.cli.commandline.tool_commands`,
@@ -35,6 +45,12 @@ Exit codes (the same for every command, tools included: :mod:`jaxftc.cli.command
 """
 
 from __future__ import annotations
+
+from . import interrupts as _interrupts
+
+# First: from here on a Ctrl-C while the command's modules import (JAX's take seconds) is one
+# line and exit code 130.
+_interrupts.quit_while_importing()
 
 import argparse
 import json

@@ -25,12 +25,15 @@ from pathlib import Path
 
 from jaxftc.fields import ScenarioError, _show, printable
 
+from .interrupts import EXIT_INTERRUPTED as EXIT_INTERRUPTED
+from .interrupts import CommandInterrupts, quit_interrupted
+from .interrupts import SafeInterrupts as SafeInterrupts
+from .interrupts import at_quit as at_quit
+
 EXIT_USAGE = 2
 """Exit code of bad input: a bad option, scenario file or value (as argparse's own)."""
 EXIT_FAILED = 3
 """Exit code of a run that failed: it went non-finite or diverged (its outputs are written)."""
-EXIT_INTERRUPTED = 130
-"""Exit code of Ctrl-C (128 + SIGINT, as a shell reports it)."""
 COMMANDS_GROUP = "jaxftc.commands"
 """Entry-point group of the tools' subcommands: each names an ``add_parser(subparsers)``."""
 
@@ -459,160 +462,14 @@ def toml_table(section: str, table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-_saved_note: str | None = None
-"""What :func:`_quit_interrupted` adds to its line: the note of the :class:`SafeInterrupts`
-block that the interrupt left (where what is done was saved, how to continue)."""
-
-
-_at_quit: list[Callable[[], None]] = []
-"""Called by :func:`_quit_interrupted` before the process ends (:func:`at_quit`)."""
-
-
-def at_quit(func: Callable[[], None]) -> None:
-    """Have ``func()`` run when an interrupt ends the process at once (:func:`_quit_interrupted`,
-    which skips ``finally`` blocks): quick, and safe in a signal handler (it may run in one).
-    :class:`jaxftc.cli.layout.LocalProcesses` uses it to pass the interrupt to the processes it
-    started, whichever way the first one ends."""
-    _at_quit.append(func)
-
-
-def _quit_interrupted() -> None:
-    """Say so (one line), flush, and end the process with :data:`EXIT_INTERRUPTED` at once.
-
-    ``os._exit``: the interrupt may have come while XLA was still computing on its own threads
-    (asynchronous dispatch), and tearing the interpreter down under them crashes (a segfault,
-    exit 139). What a command had finished is on disk already (written atomically)."""
-    for func in _at_quit:
-        try:
-            func()
-        except Exception:  # noqa: BLE001 - the process ends now whatever a hook does
-            pass
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    note = _saved_note or (_sigint.deferred.note if _sigint and _sigint.deferred else None)
-    os.write(2, ("jaxftc: interrupted" + (f" ({note})" if note else "") + "\n").encode())
-    os._exit(EXIT_INTERRUPTED)
-
-
-class _Sigint:
-    """The SIGINT handler of :func:`run`: remembers the interrupt (so that one raised where
-    Python ignores exceptions, in a ``__del__`` or a weakref callback, still ends the command
-    with 130), raises ``KeyboardInterrupt`` unless a :class:`SafeInterrupts` block defers it,
-    and quits at once on a second Ctrl-C."""
-
-    def __init__(self):
-        self.requested = False
-        self.deferred: SafeInterrupts | None = None
-
-    def __call__(self, signum, frame):
-        if self.requested:
-            _quit_interrupted()
-        self.requested = True
-        if self.deferred is not None:
-            self.deferred._announce()
-            return
-        if _importing(frame):
-            # A KeyboardInterrupt in a module's import can reach a C extension's initialisation
-            # (numpy's, jaxlib's), which prints it as a traceback or crashes (a segfault);
-            # nothing is done yet: quit now.
-            _quit_interrupted()
-        raise KeyboardInterrupt
-
-
-_sigint: _Sigint | None = None
-
-
-def _importing(frame) -> bool:
-    """Whether ``frame`` (the main thread's, in a signal handler) is inside an import."""
-    while frame is not None:
-        if frame.f_code.co_filename.startswith("<frozen importlib._bootstrap"):
-            return True
-        frame = frame.f_back
-    return False
-
-
-class SafeInterrupts:
-    """Ctrl-C as a request, acted on where the command says it is safe (a context manager).
-
-    Inside the ``with`` block (under :func:`run`) the first SIGINT only records the request;
-    the command calls :meth:`check` between its stages (after a chunk is saved, between output
-    files), which raises ``KeyboardInterrupt`` there, never in the middle of an XLA
-    computation. A second SIGINT quits at once (exit code 130). Outside :func:`run` it only
-    provides :meth:`check` of a request that never comes.
-
-    Args:
-        what: the command's name in the message.
-        note: added to the final line (``jaxftc: interrupted (NOTE)``) when the interrupt ends
-            the command from this block: where what is done was saved, how to continue.
-        announce_after: seconds after the first Ctrl-C at which a line says the command is
-            stopping at the next safe point (a second Ctrl-C quits now); ``None``: at once.
-            A command whose safe point comes sooner prints only the final line.
-    """
-
-    def __init__(self, what: str = "jaxftc", note: str | None = None, announce_after=None):
-        self.what, self.note, self.announce_after = what, note, announce_after
-        self._timer = None
-
-    @property
-    def requested(self) -> bool:
-        return _sigint is not None and _sigint.requested
-
-    def check(self) -> None:
-        """Raise ``KeyboardInterrupt`` if Ctrl-C was pressed."""
-        if self.requested:
-            self._cancel()
-            raise KeyboardInterrupt
-
-    def _announce(self) -> None:
-        # os.write, not print: the handler may run while the main thread is inside a write to
-        # sys.stderr (the progress bar), and a buffered stream is not reentrant.
-        line = (
-            f"\n{self.what}: interrupt: stopping at the next safe point, what is finished is "
-            "kept (Ctrl-C again to quit now)\n"
-        ).encode()
-        if self.announce_after is None:
-            os.write(2, line)
-            return
-        import threading
-
-        def late():
-            if _sigint is not None and _sigint.deferred is self:
-                os.write(2, line)
-
-        self._timer = threading.Timer(self.announce_after, late)
-        self._timer.daemon = True
-        self._timer.start()
-
-    def _cancel(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
-
-    def __enter__(self):
-        if _sigint is not None:
-            _sigint.deferred = self
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        global _saved_note
-        self._cancel()
-        if _sigint is not None and _sigint.deferred is self:
-            _sigint.deferred = None
-            if exc_type is not None and issubclass(exc_type, KeyboardInterrupt):
-                _saved_note = self.note
-        return False
-
-
 def run(func, args, final: bool = False) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
     decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
     Ctrl-C at any moment into one line and exit code 130.
 
-    On Ctrl-C the process ends at once (:func:`_quit_interrupted`, ``os._exit``), also when the
-    interrupt was swallowed on the way (the command then ends with 130 when it returns).
+    On Ctrl-C the process ends at once (:func:`~jaxftc.cli.interrupts.quit_interrupted`,
+    ``os._exit``), also when the interrupt was swallowed on the way (the command then ends with
+    130 when it returns); the handling is :class:`~jaxftc.cli.interrupts.CommandInterrupts`.
 
     Args:
         func: the command, ``func(args) -> int``.
@@ -625,33 +482,7 @@ def run(func, args, final: bool = False) -> int:
             exits 130, instead of being ignored. Otherwise the previous SIGINT handler is
             restored and the process's XLA options are left as they are.
     """
-    import signal
-    import threading
-
-    global _sigint, _saved_note
-
-    main_thread = threading.current_thread() is threading.main_thread()
-    handler, previous = _Sigint(), None
-    _saved_note = None
-    previous_hook = sys.unraisablehook
-
-    def unraisable(u):
-        # The KeyboardInterrupt of a Ctrl-C raised where Python ignores exceptions (a gc or
-        # weakref callback, a __del__): quit now, instead of a traceback and a command that
-        # goes on.
-        if (
-            handler.requested
-            and u.exc_type is not None
-            and issubclass(u.exc_type, KeyboardInterrupt)
-        ):
-            _quit_interrupted()
-        previous_hook(u)
-
-    if main_thread:
-        previous = signal.signal(signal.SIGINT, handler)
-        _sigint = handler
-        sys.unraisablehook = unraisable
-    try:
+    with CommandInterrupts() as interrupts:
         try:
             if final:  # the whole process: before JAX starts its backend (children inherit it)
                 from .layout import single_kernel_loops, wide_vectors
@@ -661,8 +492,8 @@ def run(func, args, final: bool = False) -> int:
             status = func(args)
             sys.stdout.flush()  # a full disk or a closed pipe on stdout: here, not at exit
         except Exception as e:
-            if handler.requested:
-                _quit_interrupted()
+            if interrupts.requested:
+                quit_interrupted()
             if _output_error(e):
                 _discard_stdout()
                 where = f" {printable(e.filename)!r}" if e.filename else " the output"
@@ -675,18 +506,13 @@ def run(func, args, final: bool = False) -> int:
                 raise
         except BaseException as e:
             # A KeyboardInterrupt, or one that a C++ callback turned into another exception.
-            if handler.requested or isinstance(e, KeyboardInterrupt):
-                _quit_interrupted()
+            if interrupts.requested or isinstance(e, KeyboardInterrupt):
+                quit_interrupted()
             raise
-        if handler.requested:
-            _quit_interrupted()
-    finally:
-        if main_thread:
-            _sigint = None
-            signal.signal(signal.SIGINT, previous)
-            sys.unraisablehook = previous_hook
-    if final and main_thread:
-        signal.signal(signal.SIGINT, _exit_interrupted)
+        if interrupts.requested:
+            quit_interrupted()
+    if final:
+        interrupts.quit_from_now_on()
     return status
 
 
@@ -722,7 +548,3 @@ def _input_error(e: BaseException) -> bool:
         return True
     nlga = sys.modules.get("jaxftc.nlga")
     return nlga is not None and isinstance(e, nlga.DesignError)
-
-
-def _exit_interrupted(signum, frame):
-    _quit_interrupted()

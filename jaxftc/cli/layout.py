@@ -19,6 +19,8 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
+from .interrupts import at_quit
+
 _BEFORE_PIN: list[int] | None = None  # the usable CPUs before pin_first pinned this process
 
 
@@ -345,8 +347,6 @@ class LocalProcesses:
                 )
             )
             self.logs.append(log)
-        from .commandline import at_quit
-
         at_quit(self.interrupt)  # a quit-at-once (a Ctrl-C in an import, a second one) too
         if not backend_started():
             pin_first(now=not pin_later)
