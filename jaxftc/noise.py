@@ -14,8 +14,8 @@ a ``lax.scan`` under ``vmap``:
 - JAX lowers its Threefry-2x32 primitive on CPU with its 5 groups of rounds as a rolled
   ``fori_loop`` (to keep compile times short). Inside the rollout's scan that is a loop inside
   the loop body, run once per sample, with the rotation amounts as loop-carried values. Here the
-  hash is JAX's own unrolled Threefry (the one it emits for GPU and TPU), traced as plain
-  ``lax`` ops that fuse with the rest of the step.
+  hash is the same Threefry written out unrolled (the form JAX emits for GPU and TPU), traced
+  as plain ``lax`` ops that fuse with the rest of the step.
 - ``jax.random.bits(key, (n,))`` hashes an ``(n,)`` counter; under ``vmap`` that is a
   ``(batch, n)`` array whose per-run key is broadcast along the minor axis, which XLA:CPU
   vectorises poorly. Here each of the ``n`` words is hashed on its own ``(batch,)`` array.
@@ -25,9 +25,9 @@ On a 2-core Xeon at batch 4096 the draw of five normals per sample inside a scan
 profiles it). The rollout also carries each draw from one step to the next
 (:mod:`jaxftc.rollout`), so that XLA computes it once per step.
 
-Where the fast path cannot promise the same numbers (a non-Threefry key, the non-partitionable
-Threefry mode, or a JAX without the unrolled hash), :func:`step_normals` uses ``jax.random``
-directly, so the numbers never depend on which path ran.
+Where the fast path cannot promise the same numbers (a non-Threefry key, or the
+non-partitionable Threefry mode), :func:`step_normals` uses ``jax.random`` directly, so the
+numbers never depend on which path ran.
 
 ``counter`` stream
 ------------------
@@ -84,39 +84,46 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
-try:  # JAX's unrolled Threefry-2x32 hash (a plain function of uint32 arrays).
-    from functools import partial
-
-    from jax._src.random.threefry2x32 import _threefry2x32_lowering
-
-    _unrolled_threefry = partial(_threefry2x32_lowering, use_rolled_loops=False)
-except ImportError:  # pragma: no cover - depends on the JAX version
-    _unrolled_threefry = None
+_ROTATIONS = (13, 15, 26, 6, 17, 29, 16, 24)
+"""Threefry-2x32's rotation amounts, bits, of rounds ``0 .. 7`` (mod 8) (Salmon et al., 2011)."""
+_PARITY = np.uint32(0x1BD11BDA)
+"""The key schedule's parity constant (Threefish's ``C240`` for 32-bit words)."""
 
 
 def fast_path_available(key: Array) -> bool:
     """Whether :func:`step_normals` can use the unrolled, per-word hash for ``key``."""
     return (
-        _unrolled_threefry is not None
-        and bool(jax.config.jax_threefry_partitionable)
+        bool(jax.config.jax_threefry_partitionable)
         and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
         and str(jax.random.key_impl(key)) == "threefry2x32"
     )
 
 
+def _rotate_left(x: Array, bits: int) -> Array:
+    return lax.shift_left(x, np.uint32(bits)) | lax.shift_right_logical(x, np.uint32(32 - bits))
+
+
 def threefry2x32(k1: Array, k2: Array, x1: Array, x2: Array) -> tuple[Array, Array]:
     """The Threefry-2x32 hash (20 rounds) of counter ``(x1, x2)`` under key ``(k1, k2)``.
 
-    Same values as ``jax.extend.random.threefry2x32_p``; unrolled, with constant rotations.
-    All arguments are uint32 arrays (broadcast together).
+    Same values as ``jax.extend.random.threefry2x32_p`` (Salmon, Moraes, Dror and Shaw,
+    "Parallel random numbers: as easy as 1, 2, 3", SC 2011): five groups of four
+    add-rotate-xor rounds, each group followed by a key injection; written out unrolled, with
+    constant rotations, so that it compiles to plain ``lax`` ops (JAX's own CPU lowering of the
+    primitive is a rolled loop). All arguments are uint32 arrays (broadcast together).
     """
-    if _unrolled_threefry is None:  # pragma: no cover - depends on the JAX version
-        from jax.extend.random import threefry2x32_p
-
-        shape = jnp.broadcast_shapes(*(jnp.shape(a) for a in (k1, k2, x1, x2)))
-        args = [jnp.broadcast_to(jnp.asarray(a, jnp.uint32), shape) for a in (k1, k2, x1, x2)]
-        return tuple(threefry2x32_p.bind(*args))
-    return tuple(_unrolled_threefry(k1, k2, x1, x2))
+    keys = (k1, k2, k1 ^ k2 ^ _PARITY)
+    x1 = x1 + keys[0]
+    x2 = x2 + keys[1]
+    for group in range(1, 6):
+        first = 4 * ((group - 1) % 2)
+        for bits in _ROTATIONS[first : first + 4]:
+            x1 = x1 + x2
+            x2 = _rotate_left(x2, bits)
+            x2 = x1 ^ x2
+        x1 = x1 + keys[group % 3]
+        x2 = x2 + keys[(group + 1) % 3] + np.uint32(group)
+    return x1, x2
 
 
 def _normal_from_bits(bits: Array) -> Array:

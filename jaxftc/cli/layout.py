@@ -42,13 +42,23 @@ def pin(cpu: int) -> None:
 def backend_started() -> bool:
     """Whether JAX has started its backend in this process (the command was called from a
     program that already computed with JAX): then it cannot be given one device per core, and
-    the work stays in this process."""
-    try:
-        from jax._src import xla_bridge
+    the work stays in this process.
 
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+    JAX has no public query for it; its option ``jax_num_cpu_devices`` tells: JAX refuses to
+    change it once the backend has started (``RuntimeError``), so a change is tried, and undone.
+    """
+    import jax
+
+    try:
+        devices = jax.config.jax_num_cpu_devices
+    except AttributeError:  # pragma: no cover - a JAX without the option
         return False
+    try:
+        jax.config.update("jax_num_cpu_devices", devices + 1)
+    except RuntimeError:
+        return True
+    jax.config.update("jax_num_cpu_devices", devices)
+    return False
 
 
 def cpu_only() -> bool:
