@@ -58,7 +58,7 @@ class Crank(Plant):
 
 
 def _main(argv):
-    from compare.cli import main
+    from tuning.compare.cli import main
 
     return main(argv)
 
@@ -68,7 +68,7 @@ def _compare_process(argv) -> None:
     import sys
 
     proc = subprocess.run(
-        [sys.executable, "-m", "compare", *argv], capture_output=True, text=True, timeout=900
+        [sys.executable, "-m", "tuning.compare", *argv], capture_output=True, text=True, timeout=900
     )
     assert proc.returncode == 0, proc.stderr
 
@@ -206,8 +206,8 @@ def test_reads_a_jaxftc_scenario_file(tmp_path):
     ignored, and [compare] read."""
     import argparse
 
-    from compare.cli import add_arguments, resolve
     from jaxftc.cli import main as jaxftc_main
+    from tuning.compare.cli import add_arguments, resolve
 
     path = tmp_path / "s.toml"
     import contextlib

@@ -152,7 +152,7 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     and completes the leaderboard."""
     out = tmp_path / "cmp"
     two = ["--local-processes", str(min(2, len(os.sched_getaffinity(0))))]
-    proc = _start("compare.cli", [*COMPARE, *two, "--out", str(out)])
+    proc = _start("tuning.compare.cli", [*COMPARE, *two, "--out", str(out)])
     tuned = out / "two_mass" / "tune"
     _wait_for(lambda: tuned.is_dir() and any(tuned.glob("*/tuned.json")), proc)
     first = next(tuned.glob("*/tuned.json"))
@@ -168,7 +168,7 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     assert _processes_of(out) == [], _processes_of(out)
     assert not (out / "leaderboard.json").exists()
     rerun = subprocess.run(
-        [sys.executable, "-m", "compare", *COMPARE, *two, "--out", str(out)],
+        [sys.executable, "-m", "tuning.compare", *COMPARE, *two, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=900,

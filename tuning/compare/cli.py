@@ -1,4 +1,4 @@
-"""``jaxftc compare`` (and ``python -m compare``): which friction estimator should I use?
+"""``jaxftc compare`` (and ``python -m tuning.compare``): which friction estimator should I use?
 
 For each plant and estimator: tune the estimator's gains with ``jaxftc tune``'s optimiser, the
 same objective, training runs and step budget for every one; then evaluate every estimator,
@@ -7,9 +7,9 @@ numbers), with the friction-ageing analysis. Writes ``leaderboard.md``, ``leader
 ``leaderboard.csv`` and plots in ``--out``. Rerun the same command (or ``--resume DIR``) to
 continue an interrupted comparison.
 
-Settings: the ``[compare]`` table (see :mod:`compare.config`) and the options below (which win).
-``--config`` gives a scenario (and its ``[montecarlo]`` table) for its own plant; other plants
-use their defaults (``jaxftc scenario --plant P``).
+Settings: the ``[compare]`` table (see :mod:`tuning.compare.config`) and the options below
+(which win). ``--config`` gives a scenario (and its ``[montecarlo]`` table) for its own plant;
+other plants use their defaults (``jaxftc scenario --plant P``).
 """
 
 from __future__ import annotations
@@ -201,7 +201,7 @@ def _sets_dtype(args) -> bool:
 
 def worker_argv(args, directory: str, worker: int) -> list[str]:
     """The command line of local process ``worker``: this comparison, in ``directory``."""
-    argv = [sys.executable, "-m", "compare"]
+    argv = [sys.executable, "-m", "tuning.compare"]
     if args.config:
         argv += ["--config", str(args.config)]
     for o in args.overrides:
@@ -285,7 +285,7 @@ def _command(args, processes: int) -> int:
 
 def main(argv=None) -> int:
     def parse_and_run(argv):
-        parser = ArgumentParser(prog="python -m compare", description=__doc__)
+        parser = ArgumentParser(prog="python -m tuning.compare", description=__doc__)
         add_arguments(parser)
         return command(parser.parse_args(argv))
 
