@@ -24,8 +24,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxftc import layout as _layout
-from jaxftc import provenance as _provenance
+from jaxftc.cli import layout as _layout
+from jaxftc.cli import provenance as _provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "results"

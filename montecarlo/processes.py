@@ -2,7 +2,7 @@
 process computes a chunk, and which one draws a figure.
 
 One process alone computes every chunk not on disk and draws every figure. Several processes
-of one machine (:mod:`montecarlo.cli`, :class:`jaxftc.layout.LocalProcesses`) share the output
+of one machine (:mod:`montecarlo.cli`, :class:`jaxftc.cli.layout.LocalProcesses`) share the output
 directory: each claims a chunk through its file before computing it
 (:func:`~montecarlo.store.claim_chunk`); the first one compiles the chunk program for all of
 them, waits for the others, computes any chunk one left unfinished, and shares the figures with
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import jax
 
-from jaxftc.layout import layout_text, pin_every_thread
+from jaxftc.cli.layout import layout_text, pin_every_thread
 
 from . import report, store
 from .config import MonteCarloConfig
@@ -52,8 +52,8 @@ class Processes:
         compile_for_others: the others wait for this process to compile the chunk program, and
             load it from the persistent compilation cache (:func:`montecarlo.runner.work` with
             ``compiled_elsewhere``): this process compiles it on every core (it was started
-            with :func:`jaxftc.layout.pin_first` ``now=False``), then pins itself
-            (:func:`jaxftc.layout.pin_every_thread`) and marks it
+            with :func:`jaxftc.cli.layout.pin_first` ``now=False``), then pins itself
+            (:func:`jaxftc.cli.layout.pin_every_thread`) and marks it
             (:func:`store.mark_compiled`). One compile on two cores instead of one on each:
             every process starts its first chunk sooner.
     """
@@ -67,7 +67,7 @@ class Processes:
     @classmethod
     def beside(cls, local, count: int) -> Processes:
         """The first process of ``count``, beside ``local``: the
-        :class:`jaxftc.layout.LocalProcesses` it started (``None``: none, it is alone)."""
+        :class:`jaxftc.cli.layout.LocalProcesses` it started (``None``: none, it is alone)."""
         if local is None:
             return cls(count)
         return cls(

@@ -13,12 +13,12 @@ import jax
 
 import jaxftc
 from jaxftc import estimators
-from jaxftc.layout import (
+from jaxftc.cli.layout import (
     loops_text,
     single_kernel_loops_in_effect,
     wide_vectors_in_effect,
 )
-from jaxftc.provenance import record, write_json
+from jaxftc.cli.provenance import record, write_json
 
 from . import report, store
 from .config import MonteCarloConfig
@@ -42,7 +42,7 @@ def check_resources(cfg: MonteCarloConfig, n_devices: int = 1, processes: int = 
         ScenarioError: one line saying how much is needed and which option lowers it.
     """
     from jaxftc import ScenarioError
-    from jaxftc.commandline import batch_bytes, check_memory
+    from jaxftc.cli.commandline import batch_bytes, check_memory
 
     s, n = cfg.scenario, cfg.runs
     chunk = -(-cfg.chunk_size // n_devices) * n_devices
@@ -95,7 +95,7 @@ def run(
         check_interrupt: called between stages (after each saved chunk, between the output
             files), where stopping is safe: no computation is in flight and what is finished
             is on disk. It raises (``KeyboardInterrupt``) to stop
-            (:class:`jaxftc.commandline.SafeInterrupts`).
+            (:class:`jaxftc.cli.commandline.SafeInterrupts`).
         processes: the other processes of this machine sharing the chunks and the figures
             (:class:`~montecarlo.processes.Processes`); default: none.
 

@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxftc import Scenario, build
-from jaxftc.plants.base import stack
-from jaxftc.provenance import atomic_write_bytes, write_json
+from jaxftc.cli.provenance import atomic_write_bytes, write_json
+from jaxftc.plants import stack
 
 from . import grid as grid_mod
 from . import objective as obj
@@ -266,8 +266,7 @@ def _failed(metrics) -> np.ndarray:
 def _when_and_where(objective, values, loop, keys, index: int, scenario: Scenario) -> str:
     """One line on run ``index`` of a batch: when and where it failed (the run recorded again:
     same draw and noise as in the objective, :func:`tuning.objective.run_metrics`)."""
-    from jaxftc import rollout
-    from jaxftc.cli import run_failure
+    from jaxftc import rollout, run_failure
     from jaxftc.distribution import sample
 
     key = keys[index]
@@ -317,7 +316,8 @@ def tune(
         resume: continue the run checkpointed in ``out`` (which must be this run: the same
             scenario, settings and distribution, else ``ScenarioError``).
         check_interrupt: called after each checkpoint is saved (and between the evaluations);
-            raises ``KeyboardInterrupt`` to stop there (:class:`jaxftc.commandline.SafeInterrupts`).
+            raises ``KeyboardInterrupt`` to stop there
+            (:class:`jaxftc.cli.commandline.SafeInterrupts`).
         inputs: the run's inputs as TOML, written as :data:`INPUTS` beside the checkpoint when
             its first step is saved (what ``jaxftc tune --resume DIR`` reads).
 

@@ -1,18 +1,28 @@
-"""The ``jaxftc`` console script.
+"""The commands built on the jaxftc library, and the ``jaxftc`` console script.
+
+The library (:mod:`jaxftc`) simulates and designs; this package is the layer above it that the
+commands share: the parser, exit codes and one-line errors (:mod:`~jaxftc.cli.commandline`),
+Ctrl-C (:mod:`~jaxftc.cli.interrupts`), the local process layout (:mod:`~jaxftc.cli.layout`),
+the record written next to every output (:mod:`~jaxftc.cli.provenance`), ``jaxftc reproduce``
+(:mod:`~jaxftc.cli.reproduce`) and the figures (:mod:`~jaxftc.cli.plots`, drawn with
+matplotlib's Agg backend). Importing it in a command's own process makes a Ctrl-C during the
+imports one line and exit code 130 (:func:`~jaxftc.cli.interrupts.quit_while_importing`); a
+program that imports it keeps its own SIGINT handling.
 
 Subcommands of jaxftc itself: ``simulate``, ``reproduce``, ``scenario``. Tools built on jaxftc
-(``montecarlo``, ``tuning``) add theirs through the ``jaxftc.commands`` entry-point group: each
-entry point names a function ``add_parser(subparsers)`` that adds a subparser and sets
-``func(args) -> int`` as its default. The scenario sections a tool owns (tables of the same TOML
-that jaxftc does not read, like ``[montecarlo]``) are the attribute ``sections`` of that
-function, a tuple of names: ``simulate`` and ``reproduce`` accept and ignore them, so one file
-serves every command. Their default tables are the attribute ``defaults`` of that function,
+(``montecarlo``, ``tune``, ``compare``) add theirs through the
+``jaxftc.commands`` entry-point group: each entry point names a function
+``add_parser(subparsers)`` that adds a subparser and sets ``func(args) -> int`` as its default.
+The scenario sections a tool owns (tables of the same TOML that jaxftc does not read, like
+``[montecarlo]``) are the attribute ``sections`` of that function, a tuple of names:
+``simulate`` and ``reproduce`` accept and ignore them, so one file serves every command. Their
+default tables are the attribute ``defaults`` of that function,
 ``defaults(plant) -> {section: {key: value}}``, which ``jaxftc scenario`` prints after jaxftc's
 own (and ``reads``, a tuple, names a section of another tool that a tool also reads). jaxftc
-never imports those packages directly (:func:`~jaxftc.commandline.tool_commands`,
-:func:`~jaxftc.commandline.tool_sections`, :func:`~jaxftc.commandline.tool_defaults`).
+never imports those packages directly (:func:`~jaxftc.cli.commandline.tool_commands`,
+:func:`~jaxftc.cli.commandline.tool_sections`, :func:`~jaxftc.cli.commandline.tool_defaults`).
 
-Exit codes (the same for every command, tools included: :mod:`jaxftc.commandline`):
+Exit codes (the same for every command, tools included: :mod:`jaxftc.cli.commandline`):
 
 ==== =========================================================================================
 0    done
@@ -36,11 +46,19 @@ Exit codes (the same for every command, tools included: :mod:`jaxftc.commandline
 
 from __future__ import annotations
 
+from . import interrupts as _interrupts
+
+# First: from here on a Ctrl-C while the command's modules import (JAX's take seconds) is one
+# line and exit code 130.
+_interrupts.quit_while_importing()
+
 import argparse
 import json
 import sys
 import time
 from importlib import metadata
+
+from jaxftc.fields import printable
 
 from .commandline import (
     EXIT_FAILED,
@@ -58,12 +76,11 @@ from .commandline import (
     tool_sections,
     trajectory_bytes,
 )
-from .fields import printable
 
 
 def _cmd_scenario(args) -> int:
-    from . import plants
-    from .scenario import ScenarioError
+    from jaxftc import plants
+    from jaxftc.scenario import ScenarioError
 
     if args.plant not in plants.names():
         raise ScenarioError(
@@ -76,9 +93,9 @@ def _cmd_scenario(args) -> int:
 def scenario_text(plant: str) -> str:
     """What ``jaxftc scenario --plant PLANT`` prints: ``plant``'s default scenario (jaxftc's
     tables), then the default tables of the installed tools' sections
-    (:func:`~jaxftc.commandline.tool_defaults`), each after a comment line naming the commands
+    (:func:`~jaxftc.cli.commandline.tool_defaults`), each after a comment line naming the commands
     that read it. Every command reads the whole file (``--config``)."""
-    from .scenario import default
+    from jaxftc.scenario import default
 
     tools = tool_defaults(plant)
     names = ["simulate", "reproduce", *(name for name, _ in tool_entries(warn=False))]
@@ -116,9 +133,11 @@ def _cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
+    from jaxftc import run_failure
+    from jaxftc.rollout import build, rollout
+
     from . import plots
     from .provenance import record, write_json
-    from .rollout import build, rollout
 
     loop = build(scenario)
     key = jax.random.key(scenario.simulation.seed)
@@ -175,93 +194,6 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _state_text(plant, x) -> str:
-    return ", ".join(
-        f"{st.name} = {v:.4g} {st.unit}" for st, v in zip(plant.states, x, strict=True)
-    )
-
-
-def run_failure(traj, metrics, scenario) -> dict | None:
-    """When and where a recorded run failed, or ``None`` when it did not.
-
-    A run fails when its state goes non-finite (``metrics.nonfinite``) or passes
-    ``simulation.state_limit`` (``metrics.diverged``), or, for the states whose
-    ``simulation.state_limit`` is ``inf``, the plant's ``divergence_limits`` (checked here on
-    the recorded state, the Monte Carlo's criterion). The loop freezes a failed run's state
-    (:func:`~jaxftc.rollout.rollout`), so a non-finite step shows as the first sample from
-    which the recorded state stops changing.
-
-    Args:
-        traj: the recorded :class:`~jaxftc.rollout.Trajectory` as NumPy arrays.
-        metrics: its :class:`~jaxftc.metrics.Metrics`.
-        scenario: the scenario it ran.
-
-    Returns:
-        ``{"reason", "time_s", "state", "text"}``: ``reason`` is ``"nonfinite"`` or
-        ``"diverged"``, ``time_s`` the time of the first failed sample (for a non-finite step:
-        of the last finite state, from which it stepped), ``state`` the state there, ``text``
-        one line saying it.
-    """
-    import numpy as np
-
-    plant = scenario.plant_model
-    state, times = np.asarray(traj.state), np.asarray(traj.time)
-    limits = np.asarray(scenario.simulation.state_limit, np.float64)
-    own = np.where(np.isfinite(limits), np.inf, np.asarray(plant.divergence_limits, np.float64))
-    nonfinite, diverged = bool(metrics.nonfinite), bool(metrics.diverged)
-
-    def first_over(bound):
-        over = np.abs(state) > bound[None, :]
-        rows = np.flatnonzero(over.any(axis=1))
-        if rows.size == 0:
-            return None
-        k = int(rows[0])
-        return k, int(np.flatnonzero(over[k])[0])
-
-    events = []  # (sample, reason, what happened there)
-    if nonfinite or diverged:
-        changed = np.flatnonzero(np.any(state[1:] != state[:-1], axis=1))
-        frozen = int(changed[-1]) + 1 if changed.size else 0
-    if nonfinite:
-        t = float(times[frozen])
-        step = scenario.simulation.sample_time
-        events.append(
-            (
-                frozen,
-                "nonfinite",
-                f"went non-finite in the step from t = {t:.6g} s to {t + step:.6g} s "
-                f"(the state was frozen at its last finite value)",
-            )
-        )
-    for bound, name in ((limits, "simulation.state_limit"), (own, "the plant's divergence limit")):
-        found = first_over(bound) if bound is own or diverged else None
-        if found is None:
-            continue
-        k, j = found
-        st = plant.states[j]
-        note = (
-            " (simulation.state_limit is inf there: set it to choose another)"
-            if bound is own
-            else ""
-        )
-        events.append(
-            (
-                k,
-                "diverged",
-                f"diverged at t = {float(times[k]):.6g} s: |{st.name}| = {abs(state[k, j]):.6g} "
-                f"{st.unit} > {bound[j]:g} {st.unit}, {name}{note}",
-            )
-        )
-    if not events:
-        return None
-    events.sort(key=lambda e: e[0])
-    k, reason = events[0][0], events[0][1]
-    x = [float(v) for v in state[k]]
-    text = "the run " + "; then ".join(e[2] for e in events)
-    text += f"; state at t = {float(times[k]):.6g} s: {_state_text(plant, x)}"
-    return {"reason": reason, "time_s": float(times[k]), "state": x, "text": text}
-
-
 def _cmd_reproduce(args) -> int:
     from .reproduce import main as reproduce_main
 
@@ -269,8 +201,8 @@ def _cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import plants
-    from .scenario import DEFAULT_PLANT
+    from jaxftc import plants
+    from jaxftc.scenario import DEFAULT_PLANT
 
     parser = ArgumentParser(
         prog="jaxftc",
@@ -322,14 +254,10 @@ def _version() -> str:
 
 def main(argv=None) -> int:
     """The ``jaxftc`` command; ``argv`` default: the command line (this process is then the
-    command: see :func:`~jaxftc.commandline.run`'s ``final``). Returns the exit code."""
+    command: see :func:`~jaxftc.cli.commandline.run`'s ``final``). Returns the exit code."""
 
     def command(argv):
         args = build_parser().parse_args(argv)
         return args.func(args)
 
     return run(command, argv, final=argv is None)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

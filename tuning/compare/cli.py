@@ -1,4 +1,4 @@
-"""``jaxftc compare`` (and ``python -m compare``): which friction estimator should I use?
+"""``jaxftc compare`` (and ``python -m tuning.compare``): which friction estimator should I use?
 
 For each plant and estimator: tune the estimator's gains with ``jaxftc tune``'s optimiser, the
 same objective, training runs and step budget for every one; then evaluate every estimator,
@@ -7,9 +7,9 @@ numbers), with the friction-ageing analysis. Writes ``leaderboard.md``, ``leader
 ``leaderboard.csv`` and plots in ``--out``. Rerun the same command (or ``--resume DIR``) to
 continue an interrupted comparison.
 
-Settings: the ``[compare]`` table (see :mod:`compare.config`) and the options below (which win).
-``--config`` gives a scenario (and its ``[montecarlo]`` table) for its own plant; other plants
-use their defaults (``jaxftc scenario --plant P``).
+Settings: the ``[compare]`` table (see :mod:`tuning.compare.config`) and the options below
+(which win). ``--config`` gives a scenario (and its ``[montecarlo]`` table) for its own plant;
+other plants use their defaults (``jaxftc scenario --plant P``).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from jaxftc import layout
-from jaxftc.commandline import (
+from jaxftc.cli import layout
+from jaxftc.cli.commandline import (
     ArgumentParser,
     add_scenario_options,
     enable_dtype,
@@ -27,7 +27,7 @@ from jaxftc.commandline import (
     output_directory,
     tool_sections,
 )
-from jaxftc.commandline import run as run_cli
+from jaxftc.cli.commandline import run as run_cli
 
 DEFAULT_OUT = "out/compare"
 
@@ -79,7 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="processes sharing the jobs, one pinned to each core (default: one per usable "
         "core on a CPU-only JAX, else 1; 1: this process only)",
     )
-    # A process started by another to share its jobs (jaxftc.layout).
+    # A process started by another to share its jobs (jaxftc.cli.layout).
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
 
 
@@ -201,7 +201,7 @@ def _sets_dtype(args) -> bool:
 
 def worker_argv(args, directory: str, worker: int) -> list[str]:
     """The command line of local process ``worker``: this comparison, in ``directory``."""
-    argv = [sys.executable, "-m", "compare"]
+    argv = [sys.executable, "-m", "tuning.compare"]
     if args.config:
         argv += ["--config", str(args.config)]
     for o in args.overrides:
@@ -224,7 +224,7 @@ def worker_argv(args, directory: str, worker: int) -> list[str]:
 
 def command(args) -> int:
     """Validate, then run. By default the jobs are shared by one pinned process per usable
-    core (:mod:`jaxftc.layout`; this one is the first and writes the leaderboard): started
+    core (:mod:`jaxftc.cli.layout`; this one is the first and writes the leaderboard): started
     here, each claims whole jobs (a tuning, a Monte Carlo) through files in ``DIR/claims``."""
     if args.worker is not None:
         layout.pin_worker()
@@ -285,7 +285,7 @@ def _command(args, processes: int) -> int:
 
 def main(argv=None) -> int:
     def parse_and_run(argv):
-        parser = ArgumentParser(prog="python -m compare", description=__doc__)
+        parser = ArgumentParser(prog="python -m tuning.compare", description=__doc__)
         add_arguments(parser)
         return command(parser.parse_args(argv))
 

@@ -19,6 +19,8 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
+from .interrupts import at_quit
+
 _BEFORE_PIN: list[int] | None = None  # the usable CPUs before pin_first pinned this process
 
 
@@ -40,13 +42,23 @@ def pin(cpu: int) -> None:
 def backend_started() -> bool:
     """Whether JAX has started its backend in this process (the command was called from a
     program that already computed with JAX): then it cannot be given one device per core, and
-    the work stays in this process."""
-    try:
-        from jax._src import xla_bridge
+    the work stays in this process.
 
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+    JAX has no public query for it; its option ``jax_num_cpu_devices`` tells: JAX refuses to
+    change it once the backend has started (``RuntimeError``), so a change is tried, and undone.
+    """
+    import jax
+
+    try:
+        devices = jax.config.jax_num_cpu_devices
+    except AttributeError:  # pragma: no cover - a JAX without the option
         return False
+    try:
+        jax.config.update("jax_num_cpu_devices", devices + 1)
+    except RuntimeError:
+        return True
+    jax.config.update("jax_num_cpu_devices", devices)
+    return False
 
 
 def cpu_only() -> bool:
@@ -79,7 +91,7 @@ SINGLE_KERNEL_LOOPS = (
 dispatch of each step's kernels by the runtime, one thread per loop. The benchmarks' XLA mode
 ``fused-loop``: in the closed-loop benchmark the fastest one-device mode from B = 1 to a few
 hundred runs (10-40x at B = 1), about even at thousands; measured interleaved, 0.82x the Monte
-Carlo's chunks and 0.71x a short ``jaxftc tune``. :func:`jaxftc.commandline.run` sets it for
+Carlo's chunks and 0.71x a short ``jaxftc tune``. :func:`jaxftc.cli.commandline.run` sets it for
 every command run as a process."""
 
 
@@ -130,7 +142,7 @@ cart-pole rollout, counter noise): 0.70-0.85x the time per run-step from B = 64 
 dtypes (B = 4096: float32 46 -> 34 ns, float64 88 -> 68 ns), about even at B = 1; measured
 interleaved, 0.78x the 10,000-run Monte Carlo's chunks (median of 3 rounds). A rollout step is
 long chains of dependent element-wise operations, so twice the lanes per instruction is nearly
-twice the work per chain. :func:`jaxftc.commandline.run` sets it beside
+twice the work per chain. :func:`jaxftc.cli.commandline.run` sets it beside
 :data:`SINGLE_KERNEL_LOOPS` on CPUs with AVX-512 (:func:`has_avx512`)."""
 
 
@@ -236,7 +248,7 @@ def check_count(flag: str, n: int | None) -> None:
         return
     cpus = usable_cpus()
     if n < 1 or n > len(cpus):
-        from .scenario import ScenarioError
+        from jaxftc.scenario import ScenarioError
 
         raise ScenarioError(
             f"{flag} = {n}: must be an integer from 1 to {len(cpus)} "
@@ -345,8 +357,6 @@ class LocalProcesses:
                 )
             )
             self.logs.append(log)
-        from .commandline import at_quit
-
         at_quit(self.interrupt)  # a quit-at-once (a Ctrl-C in an import, a second one) too
         if not backend_started():
             pin_first(now=not pin_later)
