@@ -1,9 +1,12 @@
 """Bring your own plant: a plant defined only in this file (a carriage on an incline, with a
 non-zero equilibrium input) goes through simulate, jax.grad, the Monte Carlo and the tuner
-without touching jaxftc; the README's example plant (docs/examples/own_plant.py) runs too."""
+without touching jaxftc; every example script under docs/examples/ runs as a user runs it."""
 
-import importlib.util
 import math
+import os
+import re
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, NamedTuple
@@ -130,16 +133,35 @@ def test_monte_carlo_and_tuning_run_on_it(scenario, tmp_path):
     assert (tmp_path / "tune" / "tuned.toml").exists()
 
 
-def test_the_readme_example_plant_runs():
-    path = ROOT / "docs" / "examples" / "own_plant.py"
-    spec = importlib.util.spec_from_file_location("own_plant", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
-    s = jaxftc.default_scenario(example.Arm()).with_overrides(
-        {"simulation.duration": 8.0, "compensator.switch_on": 4.0}
+EXAMPLES = sorted((ROOT / "docs" / "examples").glob("*.py"))
+
+
+def user_environment(home) -> dict:
+    """What a user's shell gives a script: no conftest settings, no JAX or XLA variables."""
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+    return {"PATH": path, "HOME": str(home), "LANG": "C.UTF-8", "MPLBACKEND": "Agg"}
+
+
+def test_the_examples_are_found():
+    assert "own_plant.py" in [p.name for p in EXAMPLES]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", EXAMPLES, ids=lambda p: p.name)
+def test_example_script_runs_as_a_user_runs_it(script, tmp_path):
+    """``python docs/examples/<script>`` in a fresh process with a user's environment (x64 is
+    the script's choice, not conftest's), from a scratch directory for its outputs."""
+    result = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        env=user_environment(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
-    rmse = {}
-    for kind in ("none", "nlga"):
-        _, m = jaxftc.simulate(s.with_overrides({"compensator.kind": kind}))
-        rmse[kind] = float(m.tracking_rmse)
-    assert rmse["nlga"] < rmse["none"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    if script.name == "own_plant.py":
+        rmse = dict(re.findall(r"^(none|nlga): tracking RMSE (\S+) rad$", result.stdout, re.M))
+        assert float(rmse["nlga"]) < float(rmse["none"]), result.stdout
+        assert (tmp_path / "out" / "arm_montecarlo" / "summary.json").exists()
+        assert (tmp_path / "out" / "arm_tune" / "tuned.toml").exists()

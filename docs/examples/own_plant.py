@@ -67,6 +67,8 @@ if __name__ == "__main__":
     import montecarlo
     import tuning
 
+    # The default scenario runs in float64; x64 is the caller's choice, made before any array.
+    jax.config.update("jax_enable_x64", True)
     scenario = jaxftc.default_scenario(Arm())  # registers "arm": [plant] kind = "arm" works
     for kind in ("none", "nlga"):
         _, m = jaxftc.simulate(scenario.with_overrides({"compensator.kind": kind}))
@@ -82,7 +84,8 @@ if __name__ == "__main__":
 
     cfg = montecarlo.from_tables(scenario, {"runs": 64, "duration": 8.0})
     summary = montecarlo.run(cfg, "out/arm_montecarlo", progress=False)
-    print("Monte Carlo median RMSE, nlga:", summary["compensators"]["nlga"]["tracking_rmse"])
+    median = summary["compensators"]["nlga"]["tracking_rmse"]["median"]
+    print(f"Monte Carlo, nlga: median tracking RMSE {median:.3g} rad over 64 runs")
 
     run_scenario, dist = tuning.monte_carlo_setting(scenario, {"duration": 8.0})
     config = tuning.TuningConfig(steps=20, batch=8, heldout_batch=8, grid=0)
