@@ -44,6 +44,7 @@ WIDE_BOX = ("--bound", "filter.beta=1.2,1200", "--bound", "filter.lam=0.88,880")
 # part -> list of (command, target folder under ROOT, {file in the output: name in the target}).
 # A pattern keeps every matching file under its own relative path; "*" stays within one folder.
 PARTS: dict[str, list[tuple[tuple[str, ...], str, dict[str, str]]]] = {
+    "simulate": [((*JAXFTC, "simulate"), "simulate", {"trajectory.png": "", "summary.json": ""})],
     "reproduce": [
         ((*JAXFTC, "reproduce"), "reproduce", {"*.png": "", "metrics.*": ""}),
         (
@@ -174,7 +175,7 @@ def machine() -> dict:
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),
-        "system": platform.platform(),
+        "system": f"{platform.system()} {platform.machine()}",
         "python": platform.python_version(),
         "jax": metadata.version("jax"),
         "jaxftc": metadata.version("jaxftc"),
