@@ -23,6 +23,7 @@ plugins:
           options:
             extensions:
               - griffe_public_redundant_aliases
+              - docs/hooks/rest_markup.py:RestMarkup
             docstring_style: google
             docstring_options:
               warn_missing_types: false

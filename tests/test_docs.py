@@ -254,13 +254,22 @@ def test_the_site_builds_strict(tmp_path):
     assert "rollout_metrics" in api and "ClosedLoop" in api
 
 
-def _generator():
-    spec = importlib.util.spec_from_file_location(
-        "cli_reference", ROOT / "docs" / "hooks" / "cli_reference.py"
-    )
+def _hook(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "docs" / "hooks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _generator():
+    return _hook("cli_reference")
+
+
+def test_docstrings_rest_markup_becomes_markdown():
+    markdown = _hook("rest_markup").markdown
+    text = "Uses :func:`~jaxftc.rollout.build` and :class:`jaxftc.Scenario`, ``x = 1``. In Python::"
+    assert markdown(text) == "Uses `build` and `jaxftc.Scenario`, `x = 1`. In Python:"
+    assert markdown(":mod:`the loop <jaxftc.rollout>`") == "`the loop`"
 
 
 def _parsers(parser):
