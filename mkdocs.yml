@@ -29,7 +29,7 @@ plugins:
               warn_missing_types: false
               warn_unknown_params: false
             show_source: false
-            show_root_heading: true
+            show_root_heading: false
             show_root_full_path: true
             members_order: source
             heading_level: 2
