@@ -69,6 +69,8 @@ nav:
       - jaxftc.scenario: api/scenario.md
       - jaxftc.distribution: api/distribution.md
       - jaxftc.rollout: api/rollout.md
+      - jaxftc.names: api/names.md
+      - jaxftc.streams: api/streams.md
       - jaxftc.noise: api/noise.md
       - jaxftc.metrics: api/metrics.md
       - montecarlo: api/montecarlo.md

@@ -16,7 +16,19 @@ import types as _types
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("adaptive_filter", "compensators", "friction", "lqr", "nlga", "plants", "reference")
+_SUBMODULES = (
+    "adaptive_filter",
+    "compensators",
+    "distribution",
+    "estimators",
+    "friction",
+    "lqr",
+    "names",
+    "nlga",
+    "plants",
+    "reference",
+    "streams",
+)
 _NAMES = {
     "Metrics": ("metrics", "Metrics"),
     "DesignError": ("nlga", "DesignError"),
@@ -25,7 +37,12 @@ _NAMES = {
     "LoopConfig": ("rollout", "LoopConfig"),
     "LoopParams": ("rollout", "LoopParams"),
     "Trajectory": ("rollout", "Trajectory"),
+    "LoopState": ("rollout", "LoopState"),
+    "StepOutput": ("rollout", "StepOutput"),
     "build": ("rollout", "build"),
+    "init": ("rollout", "init"),
+    "step": ("rollout", "step"),
+    "estimator_gains": ("estimators", "scenario_gains"),
     "rollout": ("rollout", "rollout"),
     "rollout_metrics": ("rollout", "rollout_metrics"),
     "rollout_estimate_error": ("rollout", "rollout_estimate_error"),

@@ -147,7 +147,7 @@ def raw(scenario, key: str):
 
 def value(scenario, key: str) -> float:
     """The resolved value of ``key`` in ``scenario``: its own, else the value of the key it
-    follows, else the value derived at build (:func:`jaxftc.rollout.estimator_gains`).
+    follows, else the value derived at build (:func:`jaxftc.estimators.scenario_gains`).
 
     Raises:
         KeyError: for a key that is not in the table of the scenario's plant.
@@ -159,10 +159,8 @@ def value(scenario, key: str) -> float:
     if entry.follows is not None:
         return value(scenario, entry.follows)
     if entry.derived:
-        from .rollout import estimator_gains
-
         name, gain = entry.path[-2], entry.path[-1]
-        return float(estimator_gains(scenario)[name][gain])
+        return float(estimators.scenario_gains(scenario)[name][gain])
     raise KeyError(f"{key}: unset and neither follows another key nor is derived")
 
 

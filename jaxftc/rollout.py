@@ -39,6 +39,7 @@ from jax import Array
 from . import adaptive_filter as af
 from . import compensators, estimators, friction, lqr, names, nlga, reference, streams
 from .estimators import Sample
+from .estimators import scenario_gains as estimator_gains
 from .metrics import Metrics, accumulate, accumulator, finalize
 from .plants import Plant
 from .scenario import Scenario, ScenarioError
@@ -296,63 +297,6 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         estimators=(estimators.get(cp.kind),) if cp.kind in compensators.RIVALS else (),
     )
     return ClosedLoop(config, params)
-
-
-def estimator_gains(scenario: Scenario) -> dict[str, dict[str, float]]:
-    """Every rival estimator's gains for ``scenario``, the derived defaults resolved.
-
-    A gain the scenario leaves unset (``None``) is derived from the nominal model's channel at
-    its LQR equilibrium ``x0`` and the scenario, at :data:`jaxftc.estimators.COMPARABLE_BANDWIDTH`
-    ``w = 12 rad/s`` (docs/model.md, "Rival estimators"):
-
-    - ``kalman.output_noise``: ``r = sum_i (dy/dx_i)^2 sigma_i^2``, the measurement noise seen in
-      ``y`` (floored at ``(1e-6 sum_i |dy/dx_i| scale_i)^2`` for a noise-free scenario);
-    - ``kalman.friction_intensity``: ``q_f`` for a Butterworth estimate at ``w``
-      (:func:`jaxftc.estimators.kalman.friction_intensity_for_bandwidth`);
-    - ``kalman.initial_friction_variance``: ``F^2`` with ``F = max(Fc, Fs) + |offset|`` (1 if 0);
-    - ``super_twisting.derivative_bound``: ``L = w |M1(x0)| F``: the channel's fault term
-      ``M1 f`` may sweep the breakaway force in ``1/w`` s;
-    - ``super_twisting.smoothing``: ``eps = sqrt(r)``, a boundary layer as wide as the noise in
-      ``y`` (less chattering, and useful gradients for tuning; 0 is the exact sign).
-
-    Derived values are rounded to 4 significant digits (they do not depend on the dtype).
-
-    Returns:
-        ``{estimator: {gain: value}}`` (plain floats).
-    """
-    s = scenario
-    given = {
-        name: {g.name: getattr(getattr(s, name), g.name) for g in estimators.get(name).gains}
-        for name in estimators.names()
-    }
-    if all(v is not None for gains in given.values() for v in gains.values()):
-        return given
-    model = s.plant_model
-    nominal = model.params(s.nominal)
-    x0, _ = model.equilibrium(nominal)
-    x0 = jnp.asarray(np.asarray(x0, np.float64), nominal[0].dtype)
-    m1, dy = _channel_at(model, nominal, x0)
-    m1, dy = abs(float(m1)), np.asarray(dy, np.float64)
-    sigma = np.asarray(s.noise.state_std, np.float64)
-    floor = (1e-6 * float(np.sum(np.abs(dy) * np.asarray(model.state_scale()))) or 1e-12) ** 2
-    r = max(float(np.sum((dy * sigma) ** 2)), floor)
-    fr = s.friction
-    force = max(fr.coulomb, fr.static) + abs(fr.offset) or 1.0
-    channel = estimators.Channel(
-        m1, r, force, estimators.COMPARABLE_BANDWIDTH, s.simulation.sample_time
-    )
-    return {name: estimators.get(name).derive(g, channel) for name, g in given.items()}
-
-
-@partial(jax.jit, static_argnums=0)
-def _channel_at(model: Plant, nominal, x0):
-    # ``M1`` and the output's gradient at x0, as one compiled program (eagerly, every
-    # primitive compiles on its own: about a second of a build).
-    out = decoupled_output(model)
-    n = model.n_states
-    m1 = out.m1(tuple(x0[j] for j in range(n)), nominal)
-    dy = jax.grad(lambda x: out.output(tuple(x[j] for j in range(n)), nominal))(x0)
-    return m1, dy
 
 
 def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:

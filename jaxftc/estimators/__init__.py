@@ -212,6 +212,76 @@ def _m1_at_states(plant):
     return jax.jit(jax.vmap(m1, (0, None)))
 
 
+def scenario_gains(scenario) -> dict[str, dict[str, float]]:
+    """The gains of every estimator with a section of its own (:func:`names`) for
+    ``scenario``, the derived defaults resolved (each estimator's
+    :meth:`~jaxftc.estimators.Estimator.derive`).
+
+    A gain the scenario leaves unset (``None``) is derived from the nominal model's channel at
+    its LQR equilibrium ``x0`` and the scenario, at :data:`jaxftc.estimators.COMPARABLE_BANDWIDTH`
+    ``w = 12 rad/s`` (docs/model.md, "Rival estimators"):
+
+    - ``kalman.output_noise``: ``r = sum_i (dy/dx_i)^2 sigma_i^2``, the measurement noise seen in
+      ``y`` (floored at ``(1e-6 sum_i |dy/dx_i| scale_i)^2`` for a noise-free scenario);
+    - ``kalman.friction_intensity``: ``q_f`` for a Butterworth estimate at ``w``
+      (:func:`jaxftc.estimators.kalman.friction_intensity_for_bandwidth`);
+    - ``kalman.initial_friction_variance``: ``F^2`` with ``F = max(Fc, Fs) + |offset|`` (1 if 0);
+    - ``super_twisting.derivative_bound``: ``L = w |M1(x0)| F``: the channel's fault term
+      ``M1 f`` may sweep the breakaway force in ``1/w`` s;
+    - ``super_twisting.smoothing``: ``eps = sqrt(r)``, a boundary layer as wide as the noise in
+      ``y`` (less chattering, and useful gradients for tuning; 0 is the exact sign).
+
+    Derived values are rounded to 4 significant digits (they do not depend on the dtype).
+
+    Returns:
+        ``{estimator: {gain: value}}`` (plain floats).
+    """
+    import jax.numpy as jnp
+    import numpy as np
+
+    s = scenario
+    given = {
+        name: {g.name: getattr(getattr(s, name), g.name) for g in get(name).gains}
+        for name in names()
+    }
+    if all(v is not None for gains in given.values() for v in gains.values()):
+        return given
+    model = s.plant_model
+    nominal = model.params(s.nominal)
+    x0, _ = model.equilibrium(nominal)
+    x0 = jnp.asarray(np.asarray(x0, np.float64), nominal[0].dtype)
+    m1, dy = _channel_program(model)(nominal, x0)
+    m1, dy = abs(float(m1)), np.asarray(dy, np.float64)
+    sigma = np.asarray(s.noise.state_std, np.float64)
+    floor = (1e-6 * float(np.sum(np.abs(dy) * np.asarray(model.state_scale()))) or 1e-12) ** 2
+    r = max(float(np.sum((dy * sigma) ** 2)), floor)
+    fr = s.friction
+    force = max(fr.coulomb, fr.static) + abs(fr.offset) or 1.0
+    channel = Channel(m1, r, force, COMPARABLE_BANDWIDTH, s.simulation.sample_time)
+    return {name: get(name).derive(g, channel) for name, g in given.items()}
+
+
+@functools.cache
+def _channel_program(model):
+    import jax
+
+    return jax.jit(functools.partial(_channel_at, model))
+
+
+def _channel_at(model, nominal, x0):
+    # ``M1`` and the output's gradient at x0, as one compiled program (eagerly, every
+    # primitive compiles on its own: about a second of a build).
+    import jax
+
+    from ..nlga import plant_output
+
+    out = plant_output(model)
+    n = model.n_states
+    m1 = out.m1(tuple(x0[j] for j in range(n)), nominal)
+    dy = jax.grad(lambda x: out.output(tuple(x[j] for j in range(n)), nominal))(x0)
+    return m1, dy
+
+
 def get(name: str) -> Estimator:
     """The estimator called ``name``.
 

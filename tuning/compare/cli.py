@@ -45,8 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--estimators",
         metavar="A,B",
-        help="estimators to tune and rank (default: nlga,model,eso,dob,kalman,super_twisting; "
-        "none and oracle are always evaluated as references)",
+        help="estimators to tune and rank (default: every registered estimator a controller "
+        "can run: nlga,model,eso,dob,kalman,super_twisting and any added with "
+        "jaxftc.estimators.register; none and oracle are always evaluated as references)",
     )
     p.add_argument("--tune-steps", type=int, metavar="N", help="optimiser steps each (default: 30)")
     p.add_argument("--batch", type=int, metavar="B", help="training runs per step (default: 16)")

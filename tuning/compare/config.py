@@ -25,17 +25,27 @@ objective            (estimate)   the tuning objective, as ``jaxftc tune --objec
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from jaxftc import ScenarioError, plants
-from jaxftc.compensators import ALL
+from jaxftc import estimators as _estimators
 from jaxftc.fields import integer, names, number, spec
 
-ESTIMATORS = ("nlga", "model", "eso", "dob", "kalman", "super_twisting")
-"""The estimators ``jaxftc compare`` tunes and ranks by default."""
-REFERENCES = ("none", "oracle")
-"""Evaluated beside them, untuned: no compensation, and the true friction."""
+REFERENCES = tuple(k for k in _estimators.kinds() if k not in _estimators.buildable())
+"""Evaluated beside the estimators, untuned: no compensation, and the true friction."""
+
+
+def default_estimators() -> tuple[str, ...]:
+    """The estimators ``jaxftc compare`` tunes and ranks by default: every registered one a
+    controller can run (:func:`jaxftc.estimators.buildable`: a user's too)."""
+    return _estimators.buildable()
+
+
+def __getattr__(name: str):
+    if name == "ESTIMATORS":  # read from the registry when asked for
+        return default_estimators()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -43,7 +53,7 @@ class CompareConfig:
     """Validated settings of one comparison (see the module docstring)."""
 
     plants: tuple[str, ...]
-    estimators: tuple[str, ...] = ESTIMATORS
+    estimators: tuple[str, ...] = field(default_factory=default_estimators)
     tune_steps: int = 30
     batch: int = 16
     runs: int = 1000
@@ -81,9 +91,9 @@ def from_table(table: Mapping[str, Any] | None, default_plants) -> CompareConfig
         if key not in known:
             raise ScenarioError(f"unknown key compare.{key} (allowed: {', '.join(sorted(known))})")
     estimators = names(
-        table.get("estimators", list(ESTIMATORS)),
+        table.get("estimators", list(default_estimators())),
         "compare.estimators",
-        tuple(k for k in ALL if k not in REFERENCES),
+        tuple(k for k in _estimators.kinds() if k not in REFERENCES),
     )
     lr = number(
         "compare.learning_rate",

@@ -44,10 +44,9 @@ from typing import Any, NamedTuple
 import jax
 
 import jaxftc
-from jaxftc import ScenarioError, estimators
+from jaxftc import ScenarioError, estimators, names
 from jaxftc.cli import layout
 from jaxftc.cli.provenance import atomic_write_bytes, record, write_json
-from jaxftc.rollout import estimator_gains
 from jaxftc.scenario import toml_value
 
 from .config import CompareConfig
@@ -56,24 +55,17 @@ from .config import CompareConfig
 def tuned_gains(kind: str, scenario: jaxftc.Scenario) -> tuple[str, ...]:
     """The scenario names of ``kind``'s gains that the comparison tunes.
 
-    Gains that are zero by default (``kalman.output_intensity``, ``super_twisting.smoothing``)
-    stay as they are (a log-space tuner cannot move a zero), and of the Kalman filter only
-    ``friction_intensity`` is tuned: its steady gain depends on ``q_f / r`` alone.
+    Every gain of the estimator marked :attr:`~jaxftc.estimators.Gain.tuned` that is positive
+    in ``scenario``: a zero gain (``kalman.output_intensity``) stays as it is (a log-space tuner
+    cannot move a zero); of the NLGA filter ``beta`` and ``lambda``, of the Kalman filter only
+    ``friction_intensity`` (its steady gain depends on ``q_f / r`` alone).
     """
-    if kind == "nlga":
-        return ("filter.forgetting_factor", "filter.bandwidth")
-    if kind == "model":
-        return (
-            "compensator.model_coulomb",
-            "compensator.model_viscous",
-            "compensator.model_bandwidth",
-        )
-    if kind == "kalman":
-        return ("kalman.friction_intensity",)
+    estimator = estimators.get(kind)
     gains = []
-    for g in estimators.get(kind).gains:
-        if getattr(getattr(scenario, kind), g.name):
-            gains.append(f"{kind}.{g.name}")
+    for g in estimator.gains:
+        key = estimator.gain_key(g.name)
+        if g.scenario and g.tuned and not g.real and names.value(scenario, key) > 0:
+            gains.append(key)
     return tuple(gains)
 
 
@@ -81,19 +73,13 @@ def base_scenario(scenario: jaxftc.Scenario) -> jaxftc.Scenario:
     """``scenario`` with every value an estimator's tuning could move made explicit: the
     model-based compensator's coefficients and bandwidth (which otherwise follow the plant's
     friction and ``filter.bandwidth``) and the rival estimators' derived gains."""
-    from tuning.parameters import scenario_value  # resolves the "follow" defaults as build does
-
-    overrides: dict[str, Any] = {
-        name: scenario_value(scenario, name)
-        for name in (
-            "compensator.model_coulomb",
-            "compensator.model_viscous",
-            "compensator.model_bandwidth",
-        )
-    }
-    for name, gains in estimator_gains(scenario).items():
-        for key, value in gains.items():
-            overrides[f"{name}.{key}"] = value
+    overrides: dict[str, Any] = {}
+    for kind in estimators.kinds():
+        e = estimators.get(kind)
+        for g in e.gains:
+            key = e.gain_key(g.name)
+            if g.scenario and not g.real and names.raw(scenario, key) is None:  # follows, derived
+                overrides[key] = names.value(scenario, key)
     return scenario.with_overrides(overrides)
 
 
