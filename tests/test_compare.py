@@ -71,6 +71,7 @@ def _compare_process(argv) -> None:
         [sys.executable, "-m", "tuning.compare", *argv], capture_output=True, text=True, timeout=900
     )
     assert proc.returncode == 0, proc.stderr
+    return proc
 
 
 def _processes() -> int:
@@ -91,7 +92,8 @@ def small(tmp_path_factory):
     argv += ["--batch", "2", "--runs", "6", "--no-progress"]
     argv += ["--set", "montecarlo.duration=2.0", "--set", "plant.kind=two_mass"]
     out = root / "out"
-    _compare_process([*argv, "--out", str(out), "--local-processes", str(_processes())])
+    proc = _compare_process([*argv, "--out", str(out), "--local-processes", str(_processes())])
+    (root / "stderr.txt").write_text(proc.stderr)
     shutil.copytree(out, root / "as_run")
     return out, argv, root / "as_run"
 
@@ -115,6 +117,16 @@ def test_compare_writes_the_leaderboard(small):
     for e in rows:
         lo, hi = e["failure_rate_ci"]
         assert 0.0 <= lo <= e["failure_rate"] <= hi <= 1.0
+
+
+def test_the_summary_line_names_the_best_buildable_estimator(small):
+    out, _, _ = small
+    board = json.loads((out / "leaderboard.json").read_text())
+    rows = board["plants"]["two_mass"]
+    best = next(r for r in rows if r["estimator"] not in ("none", "oracle"))
+    line = next(x for x in (out.parent / "stderr.txt").read_text().splitlines() if "best" in x)
+    assert f"buildable estimators {best['estimator']} ({best['gains']} gains)" in line
+    assert "oracle" not in line
 
 
 def test_leaderboard_numbers_are_the_monte_carlo_runs(small):

@@ -69,7 +69,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "simulation.dtype)",
     )
     p.add_argument("--out", default=None, metavar="DIR", help=f"output (default: {DEFAULT_OUT})")
-    p.add_argument("--resume", default=None, metavar="DIR", help="continue the comparison in DIR")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue the comparison in DIR (default: a new one in --out)",
+    )
     p.add_argument("--json", action="store_true", help="print leaderboard.json on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -272,12 +277,16 @@ def _command(args, processes: int) -> int:
     if args.json:
         print(Path(out, "leaderboard.json").read_text(), end="")
     else:
+        from jaxftc import estimators
+
         for plant, rows in board["plants"].items():
-            best = rows[0]
+            # The best a controller can run: the oracle (the true friction) is only a bound.
+            buildable = [r for r in rows if r["estimator"] in estimators.buildable()]
+            best = buildable[0] if buildable else rows[0]
             unit = scenarios[plant].plant_model.output_unit
             print(
-                f"{plant}: best tracking {best['estimator']} ({best['gains']}) "
-                f"{best['tracking_rmse']['mean']:.4g} {unit}",
+                f"{plant}: best tracking of the buildable estimators {best['estimator']} "
+                f"({best['gains']} gains) {best['tracking_rmse']['mean']:.4g} {unit}",
                 file=sys.stderr,
             )
         print(f"leaderboard -> {Path(out, 'leaderboard.md')}", file=sys.stderr)
