@@ -43,6 +43,12 @@ from jaxftc.cli.commandline import run as run_cli
 from . import config as _config
 
 DEFAULT_OUT = "out/montecarlo"
+DESCRIPTION = """\
+Run every compensator on the same sampled scenarios (plant mismatch, measurement noise,
+friction ageing: the [montecarlo] table of --config, see `jaxftc scenario`; the options below
+win) and write runs.csv, summary.json, run.json and figures to --out. Ctrl-C keeps every
+finished chunk: the same command (or --resume DIR) continues. The process layout and
+multi-host runs are described in docs/montecarlo.md."""
 FILES = ("config.toml", "run.json", "summary.json", "runs.csv")
 """Files ``jaxftc montecarlo`` writes in its output directory (checked before it runs; its
 figures too, but their names are the report's)."""
@@ -51,16 +57,56 @@ figures too, but their names are the report's)."""
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_options(p)
     p.add_argument("--runs", type=int, default=None, metavar="N", help="runs (default: 1000)")
-    p.add_argument("--chunk-size", type=int, default=None, metavar="C", help="runs per chunk")
-    p.add_argument("--seed", type=int, default=None, metavar="S", help="root seed")
-    p.add_argument("--dtype", choices=("float32", "float64"), default=None)
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="C",
+        help="most runs per compiled chunk, saved as one file (default: 256)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        metavar="S",
+        help="root seed of the draws and the noise (default: simulation.seed)",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        default=None,
+        help="floating-point type of every run (default: the scenario's simulation.dtype, "
+        "float64 unless set)",
+    )
     p.add_argument("--out", default=None, metavar="DIR", help=f"output (default: {DEFAULT_OUT})")
-    p.add_argument("--resume", default=None, metavar="DIR", help="complete the run in DIR")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="complete the run in DIR (default: a new run in --out)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed")
-    p.add_argument("--num-processes", type=int, default=None, metavar="P")
-    p.add_argument("--process-id", type=int, default=None, metavar="I")
+    p.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="multi-host run: the address of process 0 (default: this machine only)",
+    )
+    p.add_argument(
+        "--num-processes",
+        type=int,
+        default=None,
+        metavar="P",
+        help="multi-host run: the number of processes on all hosts (default: 1)",
+    )
+    p.add_argument(
+        "--process-id",
+        type=int,
+        default=None,
+        metavar="I",
+        help="multi-host run: this process's index, 0 .. P - 1 (default: 0)",
+    )
     p.add_argument(
         "--local-processes",
         type=int,
@@ -78,7 +124,7 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "montecarlo",
         help="robustness Monte Carlo: paired compensators over sampled scenarios",
-        description=__doc__,
+        description=DESCRIPTION,
     )
     add_arguments(p)
     p.set_defaults(func=command)
@@ -200,10 +246,28 @@ def command(args) -> int:
         output_directory(
             directory, "--resume" if resume else "--out", files=FILES, dirs=("chunks",)
         )
+    if resume and not args.process_id:
+        _say_where_it_resumes(cfg, directory)
     enable_dtype(cfg.dtype)
     cached = enable_compilation_cache(write=not args.process_id) is not None
-    with SafeInterrupts("montecarlo") as interrupts:
+    note = f"finished chunks kept; jaxftc montecarlo --resume {directory} completes the run"
+    with SafeInterrupts("montecarlo", note=note) as interrupts:
         return _command_and_processes(args, cfg, directory, resume, interrupts, cached)
+
+
+def _say_where_it_resumes(cfg, directory) -> None:
+    """One line on stderr: the run continues, and how much of it is on disk already."""
+    from . import store
+
+    bounds = store.chunk_bounds(cfg.runs, store.balanced_chunk(cfg.runs, cfg.chunk_size))
+    done = [b for k, b in enumerate(bounds) if store.chunk_path(directory, k).exists()]
+    runs = sum(stop - start for start, stop in done)
+    print(
+        f"jaxftc montecarlo: resuming {directory}: {runs} of {cfg.runs} runs "
+        f"({len(done)} of {len(bounds)} chunks) already done",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _work(args) -> int:
@@ -315,7 +379,7 @@ def _command(args, cfg, directory, resume, check_interrupt, local, processes) ->
 
 def main(argv=None) -> int:
     def parse_and_run(argv):
-        parser = ArgumentParser(prog="python -m montecarlo", description=__doc__)
+        parser = ArgumentParser(prog="python -m montecarlo", description=DESCRIPTION)
         add_arguments(parser)
         return command(parser.parse_args(argv))
 

@@ -164,3 +164,76 @@ def test_reproduce_small(tmp_path, capsys):
     # the uncompensated part is common to every loop (same noise, same plant)
     before = {r["tracking_rmse_before"] for r in result["table"]}
     assert len(before) == 1
+
+
+def _options(parser, path):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options(sub, (*path, name))
+        elif action.help != argparse.SUPPRESS:
+            yield " ".join(path), action
+
+
+def test_every_option_of_every_command_has_a_help_line_with_its_default():
+    import argparse
+
+    from jaxftc.cli import build_parser
+
+    flags = (argparse._StoreTrueAction, argparse._HelpAction, argparse._VersionAction)
+    seen = 0
+    for command, action in _options(build_parser(), ("jaxftc",)):
+        seen += 1
+        name = "/".join(action.option_strings) or action.dest
+        assert action.help and action.help.strip(), f"{command} {name}: no help"
+        if action.option_strings and not isinstance(action, flags):
+            # The formatter appends a default that is not None; a None default is explained.
+            assert action.default is not None or "default" in action.help, (
+                f"{command} {name}: help does not say its default"
+            )
+    assert seen > 40  # every subcommand's options were visited
+
+
+def test_command_help_speaks_to_users_not_of_internals():
+    import argparse
+
+    from jaxftc.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, command in sub.choices.items():
+        text = command.format_help()
+        for internal in ("sched_setaffinity", "thread pool", "XLA"):
+            assert internal not in text, f"jaxftc {name} --help explains {internal!r}"
+
+
+def test_the_simulate_figure_shows_the_tracking_error_on_its_own_scale():
+    """On the linear axis the error (about 1e-5 m) is invisible beside a 0.1 m reference: the
+    figure has a panel of it, scaled to it, and the applied estimate beside the true friction."""
+    import jax
+    import numpy as np
+
+    import jaxftc
+    from jaxftc.cli import plots
+
+    s = jaxftc.default_scenario("linear_axis").with_overrides(
+        {"simulation.duration": 2.0, "compensator.switch_on": 0.5, "compensator.kind": "eso"}
+    )
+    traj, _ = jaxftc.simulate(s, key=jax.random.key(0))
+    fig = plots.trajectory_figure(traj, s)
+    axes = {ax.get_ylabel().split(" [")[0]: ax for ax in fig.axes}
+    error = np.asarray(traj.output) - np.asarray(traj.reference)
+    panel = axes["tracking error"]
+    shown = panel.lines[0].get_ydata()
+    np.testing.assert_array_equal(shown, error)
+    low, high = panel.get_ylim()
+    assert high - low < 10 * np.ptp(error)  # scaled to the error, not to the reference
+    labels = [line.get_label() for line in axes["friction"].lines]
+    assert "true friction" in labels and "eso estimate" in labels
+    applied = next(x for x in axes["friction"].lines if x.get_label() == "eso estimate")
+    np.testing.assert_array_equal(applied.get_ydata(), np.asarray(traj.estimate))
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

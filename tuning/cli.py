@@ -92,7 +92,8 @@ def add_tune_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="DIR",
         help="continue the interrupted run in DIR from its checkpoint (with its own inputs, "
-        "DIR/config.toml, unless options are given: they must be the run's)",
+        "DIR/config.toml, unless options are given: they must be the run's; default: a new run "
+        "in --out)",
     )
     a("--json", action="store_true", help="print tuned.json on stdout")
     a("--quiet", action="store_true", help="no progress lines on stderr")

@@ -102,14 +102,19 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def add_scenario_options(parser: argparse.ArgumentParser) -> None:
     """``--config FILE`` and repeatable ``--set section.key=value``."""
-    parser.add_argument("--config", metavar="FILE", help="scenario TOML (see `jaxftc scenario`)")
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="scenario TOML (see `jaxftc scenario`; default: the default scenario, the paper's "
+        "cart-pole)",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="override one scenario value (TOML syntax; repeatable)",
+        help="override one scenario value (TOML syntax; repeatable; default: none)",
     )
 
 
