@@ -343,14 +343,26 @@ class Scenario:
             data[section][key] = value
         return Scenario.from_dict(data)
 
+    def inactive_keys(self) -> dict[str, str]:
+        """Keys whose value has no effect in this scenario, with the reason (``to_toml``
+        marks them): the LQR weights when ``controller.gain`` is set."""
+        out = {}
+        if self.controller.gain is not None:
+            for key in ("state_weight", "input_weight"):
+                out[f"controller.{key}"] = "controller.gain is set, no LQR design uses it"
+        return out
+
     def to_toml(self, comments: bool = True) -> str:
         """The scenario as TOML that :func:`load` reads back to an equal scenario."""
         lines = []
+        inactive = self.inactive_keys()
         for name, section in self.sections().items():
             lines.append(f"[{name}]")
             for sf in dataclasses.fields(section):
                 value = getattr(section, sf.name)
                 doc = sf.metadata.get("doc", "")
+                if f"{name}.{sf.name}" in inactive:
+                    doc = f"INACTIVE: {inactive[f'{name}.{sf.name}']}; {doc}"
                 note = f"  # {doc}" if comments and doc else ""
                 if value is None:
                     lines.append(f"# {sf.name} = ...{note}")

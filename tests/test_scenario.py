@@ -3,8 +3,10 @@
 import math
 import tomllib
 
+import numpy as np
 import pytest
 
+import jaxftc
 from jaxftc.scenario import Scenario, ScenarioError, load, parse_override
 
 
@@ -95,3 +97,18 @@ def test_bad_config_file(tmp_path):
     unknown.write_text("[plantt]\ncart_mass = 1\n")
     with pytest.raises(ScenarioError, match=r"unknown section \[plantt\]"):
         load(unknown)
+
+
+def test_a_scenario_file_marks_the_keys_that_do_nothing():
+    # The linear axis ships an explicit gain: its LQR weights design nothing.
+    axis = jaxftc.default_scenario("linear_axis")
+    assert axis.controller.gain is not None
+    lines = {line.split(" = ")[0]: line for line in axis.to_toml().splitlines() if " = " in line}
+    for key in ("state_weight", "input_weight"):
+        assert "INACTIVE: controller.gain is set" in lines[key]
+    # Changing them changes no leaf of the built loop.
+    a = jaxftc.build(axis)
+    b = jaxftc.build(axis.with_overrides({"controller.input_weight": 7.0}))
+    assert np.array_equal(np.asarray(a.params.gain), np.asarray(b.params.gain))
+    cart = jaxftc.default_scenario("cart_pole").to_toml()
+    assert "INACTIVE" not in cart
