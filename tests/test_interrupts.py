@@ -61,7 +61,7 @@ def _interrupt(proc) -> tuple[int, str]:
     return proc.returncode, err
 
 
-def _resume(out: Path) -> None:
+def _resume(out: Path) -> str:
     proc = subprocess.run(
         [sys.executable, "-m", "montecarlo", "--resume", str(out), "--no-progress"],
         capture_output=True,
@@ -70,6 +70,7 @@ def _resume(out: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert (out / "summary.json").exists() and (out / "run.json").exists()
+    return proc.stderr
 
 
 def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_path):
@@ -84,13 +85,17 @@ def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_p
     _wait_for(lambda: chunks.is_dir() and len(list(chunks.glob("c*.npz"))) >= 4, proc)
     rc, err = _interrupt(proc)
     assert rc == 130, err
-    assert "Traceback" not in err and err.rstrip().endswith("jaxftc: interrupted"), err
+    last = err.rstrip().splitlines()[-1]
+    assert "Traceback" not in err and last.startswith("jaxftc: interrupted"), err
+    assert f"jaxftc montecarlo --resume {out} completes the run" in last, last  # how to go on
     saved = sorted(p.name for p in chunks.iterdir())
     assert 4 <= len(saved) < 250 and all(n.endswith(".npz") for n in saved), saved
     assert not (out / "summary.json").exists()
     # The default layout's other process (one per core) stopped with the first one.
     assert _processes_of(out) == [], _processes_of(out)
-    _resume(out)
+    err = _resume(out)
+    runs_saved = 16 * len(saved)
+    assert f"resuming {out}: {runs_saved} of 4000 runs ({len(saved)} of 250 chunks)" in err, err
     assert len(list(chunks.glob("c*.npz"))) == 250
 
 
