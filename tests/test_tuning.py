@@ -379,3 +379,36 @@ def test_grid_search_is_brute_force_on_log_spaced_axes():
     i, k = np.unravel_index(np.argmin(brute), brute.shape)
     np.testing.assert_allclose(g.best_values, [g.axes[0][i], g.axes[1][k], 0.5])
     assert g.best_loss == brute.min()
+
+
+def test_tune_ends_on_the_best_point_it_evaluated(tmp_path):
+    """A step budget that stops the optimiser far from the optimum: the grid's best point has
+    a lower training objective, so it is the result (tuned.json, tuned.toml), and the
+    optimiser's point is reported beside it with its held-out objective."""
+    import json
+
+    import tuning
+
+    s = Scenario().with_overrides(
+        {"simulation.duration": 2.0, "compensator.switch_on": 0.5, "filter.forgetting_factor": 1.0}
+    )
+    run_scenario, dist = tuning.monte_carlo_setting(s, {"duration": 2.0})
+    config = tuning.TuningConfig(
+        params=("filter.forgetting_factor",),
+        bounds=(("filter.forgetting_factor", 0.5, 60.0),),
+        steps=1,
+        learning_rate=1e-3,
+        batch=2,
+        heldout_batch=2,
+        grid=5,
+    )
+    report = tuning.tune(run_scenario, config, dist, out=tmp_path, log=None)
+    grid, chosen = report["grid"], report["chosen"]
+    best = min(grid["best_objective"], chosen["gradient_training_objective"])
+    assert chosen["training_objective"] == best
+    assert grid["best_objective"] < chosen["gradient_training_objective"]  # the case at hand
+    assert chosen["from"] == "grid" and report["tuned"] == grid["best"]
+    assert "gradient_heldout_exact" in chosen
+    toml = (tmp_path / "tuned.toml").read_text()
+    assert f"forgetting_factor = {grid['best']['filter.forgetting_factor']!r}" in toml
+    assert json.loads((tmp_path / "tuned.json").read_text())["tuned"] == grid["best"]

@@ -380,7 +380,7 @@ def tune(
         f"tuning {', '.join(params.names)}: batch {config.batch} x "
         f"{scenario.simulation.duration:g} s, objective window {list(scenario.window)} s, "
         f"smoothing {smoothing:g} {velocity_unit(scenario)}, "
-        f"{'distribution' if dist is not None else 'fixed scenario'}"
+        f"{'runs drawn from the distribution' if dist is not None else 'fixed scenario'}"
         + (f"; resuming {len(saved['evaluations'])} saved steps" if saved else "")
     )
     t_start = time.perf_counter()
@@ -430,7 +430,43 @@ def tune(
     tuned = np.exp(result.log_values)
     say(f"stopped after {result.history[-1].step} steps: {result.reason}")
 
-    # 2. honest evaluation
+    # 2. grid check, on the training objective
+    grid_record = None
+    grid = None
+    if config.grid:
+        t0 = time.perf_counter()
+
+        def compute_grid_loss(values):
+            j, _ = obj.evaluate(objective, jnp.asarray(values, dtype), train_loop, train_keys)
+            return {"objective": float(j)}
+
+        def grid_loss(values):
+            return memo.call("grid", values, compute_grid_loss)["objective"]
+
+        def grid_progress(done, total, j):
+            if done == 1 or done == total or done % max(1, total // 10) == 0:
+                say(f"grid {done}/{total}  J {j:.6g}  [{time.perf_counter() - t0:.1f} s]")
+            memo.step_done(None)
+
+        try:
+            grid = grid_mod.search(grid_loss, params, config.grid, tuned, grid_progress)
+        except FloatingPointError as e:  # every grid point has a failed run: no check
+            say(f"grid: {e}; no check of the tuned values against the grid")
+            grid_record = {"failed": str(e), "points": config.grid ** min(2, len(params.names))}
+        timing["grid_s"] = time.perf_counter() - t0
+    # The result is the best point evaluated on the training objective: the optimiser's, or
+    # the grid's where that is lower (a step budget can stop the optimiser short of it).
+    gradient_values = tuned
+    chosen = "gradient"
+    if grid is not None and grid.best_loss < result.loss:
+        chosen = "grid"
+        tuned = np.asarray(grid.best_values, np.float64)
+        say(
+            f"kept the grid's best point: training J {grid.best_loss:.6g} against the "
+            f"optimiser's {result.loss:.6g}"
+        )
+
+    # 3. honest evaluation (held-out runs)
     t0 = time.perf_counter()
 
     def evaluate(values, loop, keys):
@@ -488,30 +524,6 @@ def tune(
         f"{h['friction_estimate_rms_reduction_percent']:.1f} % lower"
     )
 
-    # 3. grid check
-    grid_record = None
-    grid = None
-    if config.grid:
-        t0 = time.perf_counter()
-
-        def compute_grid_loss(values):
-            j, _ = obj.evaluate(objective, jnp.asarray(values, dtype), train_loop, train_keys)
-            return {"objective": float(j)}
-
-        def grid_loss(values):
-            return memo.call("grid", values, compute_grid_loss)["objective"]
-
-        def grid_progress(done, total, j):
-            if done == 1 or done == total or done % max(1, total // 10) == 0:
-                say(f"grid {done}/{total}  J {j:.6g}  [{time.perf_counter() - t0:.1f} s]")
-            memo.step_done(None)
-
-        try:
-            grid = grid_mod.search(grid_loss, params, config.grid, tuned, grid_progress)
-        except FloatingPointError as e:  # every grid point has a failed run: no check
-            say(f"grid: {e}; no check of the tuned values against the grid")
-            grid_record = {"failed": str(e), "points": config.grid ** min(2, len(params.names))}
-        timing["grid_s"] = time.perf_counter() - t0
     if grid is not None:
         gap = (result.loss - grid.best_loss) / grid.best_loss
         grid_record = {
@@ -533,6 +545,17 @@ def tune(
             + f"; tuned J {result.loss:.6g} ({100 * gap:+.2f} %)"
         )
 
+    chosen_record = {
+        "from": chosen,
+        "training_objective": result.loss if chosen == "gradient" else grid.best_loss,
+        "gradient": params.as_dict(gradient_values),
+        "gradient_training_objective": result.loss,
+    }
+    if chosen == "grid":
+        chosen_record["gradient_heldout_exact"] = obj.summary(
+            objective, evaluate(gradient_values, exact_loop, held_keys)
+        )
+
     report: dict[str, Any] = dict(record or {})
     report.update(
         {
@@ -547,6 +570,7 @@ def tune(
             "evaluation": evaluation,
             "failure": failure,
             "grid": grid_record,
+            "chosen": chosen_record,
             "optimisation": _optimisation(result, params),
             "settings": config.to_dict(),
             "friction_smoothing": {
