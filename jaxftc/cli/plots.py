@@ -35,10 +35,21 @@ def _shade_compensated(ax, switch_on, t_end):
 
 
 def trajectory(traj, scenario, path) -> Path:
-    """Tracked output vs reference, excursion, control, friction and its estimates of one run."""
+    """:func:`trajectory_figure` saved as a PNG."""
+    return _save(trajectory_figure(traj, scenario), path)
+
+
+def trajectory_figure(traj, scenario):
+    """One run: the tracked output against its reference, the tracking error on its own scale
+    (the metric ``simulate`` reports), the excursion, the control, and the true friction with
+    the estimate the compensator applies (and the NLGA and model-based estimates, which every
+    run computes)."""
+    from jaxftc import estimators
+
     plant = scenario.plant_model
+    kind = scenario.compensator.kind
     t = np.asarray(traj.time)
-    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
     on = scenario.compensator.switch_on
     for ax in axes:
         _shade_compensated(ax, on, t[-1])
@@ -46,23 +57,35 @@ def trajectory(traj, scenario, path) -> Path:
     axes[0].plot(t, traj.output, color="tab:blue", lw=1.2, label=plant.output_name)
     axes[0].set_ylabel(f"{plant.output_name} [{plant.output_unit}]")
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[1].plot(t, traj.excursion, color="tab:purple", lw=1)
-    axes[1].set_ylabel(f"{plant.excursion_name} [{plant.excursion_unit}]")
-    axes[2].plot(t, traj.control, color="0.3", lw=0.6)
-    axes[2].set_ylabel(f"u [{plant.input_unit}]")
-    axes[3].plot(t, traj.friction, color="k", lw=0.8, label="true friction")
-    axes[3].plot(t, traj.friction_estimate, color=COLORS["nlga"], lw=0.8, label="NLGA estimate")
-    axes[3].plot(
-        t, traj.model_friction_estimate, color=COLORS["model"], lw=0.8, label="model-based estimate"
-    )
-    axes[3].set_ylabel(f"friction [{plant.input_unit}]")
-    axes[3].set_xlabel("time [s]")
-    axes[3].legend(loc="upper right", fontsize=8)
+    error = np.asarray(traj.output) - np.asarray(traj.reference)
+    axes[1].plot(t, error, color="tab:blue", lw=0.8)
+    axes[1].axhline(0.0, color="k", lw=0.5)
+    axes[1].set_ylabel(f"tracking error [{plant.output_unit}]")
+    axes[2].plot(t, traj.excursion, color="tab:purple", lw=1)
+    axes[2].set_ylabel(f"{plant.excursion_name} [{plant.excursion_unit}]")
+    axes[3].plot(t, traj.control, color="0.3", lw=0.6)
+    axes[3].set_ylabel(f"u [{plant.input_unit}]")
+    axes[4].plot(t, traj.friction, color="k", lw=0.9, label="true friction")
+    if kind not in ("nlga", "model", "none", "oracle"):
+        axes[4].plot(
+            t, traj.estimate, color=estimators.color(kind), lw=0.9, label=f"{kind} estimate"
+        )
+    # Every run computes these two; faint where another estimate is the applied one.
+    for name, values, label in (
+        ("nlga", traj.friction_estimate, "NLGA estimate"),
+        ("model", traj.model_friction_estimate, "model-based estimate"),
+    ):
+        alpha = 1.0 if kind in (name, "none", "oracle") else 0.45
+        axes[4].plot(t, values, color=COLORS[name], lw=0.8, alpha=alpha, label=label)
+    axes[4].set_ylabel(f"friction [{plant.input_unit}]")
+    axes[4].set_xlabel("time [s]")
+    axes[4].legend(loc="upper right", fontsize=8)
+    applied = "" if kind in ("none", "oracle") else f"; applied: {kind} estimate"
     axes[0].set_title(
-        f"{plant.title}, compensator: {scenario.compensator.kind} (on from t = {on:g} s, shaded)",
+        f"{plant.title}, compensator: {kind} (on from t = {on:g} s, shaded{applied})",
         fontsize=10,
     )
-    return _save(fig, path)
+    return fig
 
 
 def friction_models(friction_params, path, v_max=0.15, plant=None, offset=0.0) -> Path:
