@@ -251,3 +251,23 @@ def test_importing_the_library_keeps_matplotlib_backend():
         after='"backend": matplotlib.get_backend(),',
     )
     assert found["sigint_default"] and found["backend"] == "svg", found
+
+
+def test_the_readme_layout_is_the_folder_tree():
+    """The README's "Layout" tree names folders that exist, and every package folder of the
+    repository (and every subpackage of jaxftc and tuning) is in it."""
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("## Layout", 1)[1].split("```text", 1)[1].split("```", 1)[0]
+    listed, parents = set(), []
+    for line in block.strip("\n").splitlines():
+        name = line.split()[0]
+        depth = (len(line) - len(line.lstrip(" "))) // 2
+        parents = parents[:depth] + [name.rstrip("/")]
+        listed.add("/".join(parents))
+    for path in listed:
+        assert (ROOT / path).is_dir(), f"README layout names {path}/, which is not a folder"
+    packages = {p.parent.relative_to(ROOT).as_posix() for p in ROOT.glob("*/__init__.py")}
+    packages |= {p.parent.relative_to(ROOT).as_posix() for p in ROOT.glob("jaxftc/*/__init__.py")}
+    packages |= {p.parent.relative_to(ROOT).as_posix() for p in ROOT.glob("tuning/*/__init__.py")}
+    missing = sorted(packages - listed)
+    assert not missing, f"package folders missing from the README layout: {missing}"
