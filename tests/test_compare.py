@@ -117,6 +117,8 @@ def test_compare_writes_the_leaderboard(small):
     for e in rows:
         lo, hi = e["failure_rate_ci"]
         assert 0.0 <= lo <= e["failure_rate"] <= hi <= 1.0
+    # The jobs' claims (two processes shared them) are gone, and so is their folder.
+    assert not (out / "claims").exists()
 
 
 def test_the_summary_line_names_the_best_buildable_estimator(small):
@@ -127,6 +129,192 @@ def test_the_summary_line_names_the_best_buildable_estimator(small):
     line = next(x for x in (out.parent / "stderr.txt").read_text().splitlines() if "best" in x)
     assert f"buildable estimators {best['estimator']} ({best['gains']} gains)" in line
     assert "oracle" not in line
+
+
+def _tunings(out) -> dict[str, dict]:
+    """Each estimator's tuned.json (what jaxftc tune wrote: the source of the marks)."""
+    tune = out / "two_mass" / "tune"
+    return {k: json.loads((tune / k / "tuned.json").read_text()) for k in ("nlga", "eso")}
+
+
+def test_tunings_stopped_short_are_marked_in_the_lines_and_the_leaderboard(small):
+    """Two optimiser steps do not converge (tuned.json: converged false, 'reached steps = 2'):
+    each tuning's line says so and reads its held-out objective at the defaults and tuned
+    (tuned.json's numbers); the summary line counts them; leaderboard.json, .csv and .md mark
+    each tuned row (and only those) from its tuning's outcome."""
+    import csv
+
+    out, _, _ = small
+    tunings = _tunings(out)
+    stopped = {k for k, t in tunings.items() if not t["optimisation"]["converged"]}
+    assert stopped == {"nlga", "eso"}, {k: t["optimisation"]["reason"] for k, t in tunings.items()}
+    lines = (out.parent / "stderr.txt").read_text().splitlines()
+    for kind, t in tunings.items():
+        h = t["evaluation"]["heldout_exact"]
+        line = next(x for x in lines if x.startswith(f"two_mass: {kind} tuned "))
+        assert (
+            f"its objective on 2 held-out runs {h['initial']['objective']:.4g} at the default "
+            f"gains -> {h['tuned']['objective']:.4g} tuned; not converged (stopped at the "
+            "2-step budget)"
+        ) in line, line
+        assert "training objective" not in line
+    best = next(x for x in lines if "best tracking" in x)
+    assert "2 of 2 tunings not converged (" in best, best
+    assert best.endswith(": stopped at the 2-step budget, see --tune-steps)"), best
+
+    board = json.loads((out / "leaderboard.json").read_text())
+    rows = board["plants"]["two_mass"]
+    with open(out / "leaderboard.csv", newline="") as f:
+        table = {(r["estimator"], r["gains"]): r for r in csv.DictReader(f)}
+    md = (out / "leaderboard.md").read_text()
+    for e in rows:
+        key = (e["estimator"], e["gains"])
+        if e["gains"] != "tuned":
+            assert "tuning" not in e and table[key]["tuning_converged"] == ""
+            continue
+        o = tunings[e["estimator"]]["optimisation"]
+        assert e["tuning"] == {
+            "converged": o["converged"],
+            "reason": o["reason"],
+            "steps_taken": o["steps_taken"],
+            "steps": 2,
+        }
+        row = table[key]
+        assert (row["tuning_converged"], row["tuning_steps_taken"]) == ("False", "2")
+        assert row["tuning_stopped_because"] == "reached steps = 2"
+        assert f"| {e['estimator']} | tuned (not converged) | " in md
+    summary = md.split("## Summary", 1)[1].split("## two_mass", 1)[0]
+    for kind in ("nlga", "eso"):
+        cells = next(x for x in summary.splitlines() if x.startswith(f"| {kind} |"))
+        assert cells.split("|")[2].strip().endswith("(not converged)"), cells
+    assert "the tuning stopped at the 2-step budget without converging" in summary
+    assert md.count("| tuned (not converged) |") == 2 and "| tuned |" not in md
+
+
+def _board_and_config(out):
+    from tuning.compare import from_table
+
+    board = json.loads((out / "leaderboard.json").read_text())
+    s = board["settings"]
+    return board, from_table(s, s["plants"])
+
+
+def test_the_gains_figure_hatches_the_tunings_that_did_not_converge(small):
+    """The bars drawn are the leaderboard's tuned / default gain ratios; those of a tuning
+    that did not converge are hatched, with a legend saying so; a converged one is not."""
+    import matplotlib.pyplot as plt
+
+    from tuning.compare import leaderboard
+
+    out, _, _ = small
+    board, cfg = _board_and_config(out)
+    rows = board["plants"]["two_mass"]
+
+    def bars(board):
+        fig = leaderboard.gains_figure(cfg, board)
+        ax = fig.axes[0]
+        names = [t.get_text() for t in ax.get_yticklabels()]
+        drawn = {n: (p.get_width(), p.get_hatch()) for n, p in zip(names, ax.patches, strict=True)}
+        legend = [t.get_text() for g in fig.legends for t in g.get_texts()]
+        plt.close(fig)
+        return drawn, legend
+
+    drawn, legend = bars(board)
+    expected = {}
+    for e in rows:
+        if e["gains"] == "tuned":
+            default = next(
+                r["gain_values"]
+                for r in rows
+                if r["estimator"] == e["estimator"] and r["gains"] == "default"
+            )
+            for k, v in e["gain_values"].items():
+                expected[k] = (math.log10(v / default[k]), "//")
+    assert (
+        drawn.keys()
+        == expected.keys()
+        == {
+            "filter.forgetting_factor",
+            "filter.bandwidth",
+            "eso.observer_bandwidth",
+        }
+    )
+    for k, (width, hatch) in drawn.items():
+        assert width == pytest.approx(expected[k][0], rel=1e-12) and hatch == "//", k
+    assert legend == ["hatched: tuning not converged (the gains where the optimiser stopped)"]
+    # Had eso's tuning converged: its bar plain, nlga's still hatched.
+    for e in rows:
+        if e["estimator"] == "eso" and e["gains"] == "tuned":
+            e["tuning"] = {**e["tuning"], "converged": True}
+    drawn, _ = bars(board)
+    assert drawn["eso.observer_bandwidth"][1] is None
+    assert drawn["filter.bandwidth"][1] == drawn["filter.forgetting_factor"][1] == "//"
+    for e in rows:
+        if e["gains"] == "tuned":
+            e["tuning"] = {**e["tuning"], "converged": True}
+    drawn, legend = bars(board)
+    assert {h for _, h in drawn.values()} == {None} and legend == []
+
+
+def _labelled_ticks(ax) -> list[tuple[float, str]]:
+    """The major ticks inside the x axis's view that carry a label, as drawn."""
+    ax.figure.canvas.draw()
+    lo, hi = sorted(ax.get_xlim())
+    locs = ax.xaxis.get_majorticklocs()
+    labels = ax.xaxis.get_major_formatter().format_ticks(locs)
+    return [(x, t) for x, t in zip(locs, labels, strict=True) if lo <= x <= hi and t.strip()]
+
+
+def test_the_ecdf_log_axis_has_readable_ticks(small):
+    """The comparison's ECDF (its runs span about one decade here): a log axis with at least
+    three labelled ticks, all inside the runs' range of tracking RMSE."""
+    import matplotlib.pyplot as plt
+
+    from montecarlo.report import read_csv
+    from tuning.compare import leaderboard
+
+    out, _, _ = small
+    _, cfg = _board_and_config(out)
+    fig = leaderboard.ecdf_figure(cfg, out)
+    ax = fig.axes[0]
+    values = np.concatenate(
+        [
+            read_csv(out / "two_mass" / v / "runs.csv")[f"{k}.tracking_rmse"]
+            for v in ("default", "tuned")
+            for k in cfg.kinds
+        ]
+    )
+    ticks = _labelled_ticks(ax)
+    plt.close(fig)
+    assert ax.get_xscale() == "log"
+    assert len(ticks) >= 3, ticks
+    assert values.min() / 2.5 <= min(x for x, _ in ticks) <= max(x for x, _ in ticks)
+    assert max(x for x, _ in ticks) <= values.max() * 2.5
+
+
+@pytest.mark.parametrize(
+    "low, high",
+    [(1.5e-3, 2.4e-2), (1e-6, 1.0), (1e-5, 1e5), (0.11, 0.45), (1.0, 2.0), (3.5, 3.6)],
+)
+def test_log_ticks_label_at_least_three_ticks(low, high):
+    """Data over many decades, several, about one, under one, down to a few percent: a log
+    axis with three labelled ticks or more within the data's range, and not crowded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tuning.compare.leaderboard import log_ticks
+
+    fig, ax = plt.subplots()
+    ax.plot([low, high], [0, 1])
+    log_ticks(ax, low, high)
+    ticks = _labelled_ticks(ax)
+    plt.close(fig)
+    assert ax.get_xscale() == "log"
+    inside = [x for x, _ in ticks if low * (1 - 1e-9) <= x <= high * (1 + 1e-9)]
+    assert len(inside) >= 3, ticks
+    assert len(ticks) <= 12, ticks
 
 
 def test_leaderboard_numbers_are_the_monte_carlo_runs(small):
@@ -261,4 +449,4 @@ def test_the_layout_of_processes_changes_no_result(small, tmp_path):
     assert run["processes"] == n and run["layout"].startswith(f"{n} process")
     assert sum(run["jobs_computed_by_process"].values()) == 4
     assert json.loads((alone / "run.json").read_text())["jobs_computed_by_process"] == {"0": 4}
-    assert not list((shared / "claims").glob("*.claim"))
+    assert not (shared / "claims").exists()

@@ -277,20 +277,40 @@ def _command(args, processes: int) -> int:
     if args.json:
         print(Path(out, "leaderboard.json").read_text(), end="")
     else:
-        from jaxftc import estimators
-
-        for plant, rows in board["plants"].items():
-            # The best a controller can run: the oracle (the true friction) is only a bound.
-            buildable = [r for r in rows if r["estimator"] in estimators.buildable()]
-            best = buildable[0] if buildable else rows[0]
+        for plant in board["plants"]:
             unit = scenarios[plant].plant_model.output_unit
-            print(
-                f"{plant}: best tracking of the buildable estimators {best['estimator']} "
-                f"({best['gains']} gains) {best['tracking_rmse']['mean']:.4g} {unit}",
-                file=sys.stderr,
-            )
+            print(summary_line(board, plant, unit), file=sys.stderr)
         print(f"leaderboard -> {Path(out, 'leaderboard.md')}", file=sys.stderr)
     return 0
+
+
+def summary_line(board: dict, plant: str, unit: str) -> str:
+    """``plant``'s line of the summary: the best buildable estimator (the oracle, the true
+    friction, is a bound, not a choice), its mean tracking RMSE in ``unit``, and the tunings
+    that did not converge."""
+    from jaxftc import estimators
+
+    rows = board["plants"][plant]
+    buildable = [r for r in rows if r["estimator"] in estimators.buildable()]
+    best = buildable[0] if buildable else rows[0]
+    stopped = [r for r in rows if r.get("tuning") and not r["tuning"]["converged"]]
+    line = (
+        f"{plant}: best tracking of the buildable estimators {best['estimator']} "
+        f"({best['gains']} gains) {best['tracking_rmse']['mean']:.4g} {unit}"
+    )
+    if stopped:
+        budget = [r for r in stopped if r["tuning"]["steps_taken"] >= r["tuning"]["steps"]]
+        line += (
+            f"; {len(stopped)} of {sum(bool(r.get('tuning')) for r in rows)} tunings not "
+            f"converged ({', '.join(r['estimator'] for r in stopped)}"
+            + (
+                f": stopped at the {budget[0]['tuning']['steps']}-step budget, see --tune-steps"
+                if len(budget) == len(stopped)
+                else "; see leaderboard.md"
+            )
+            + ")"
+        )
+    return line
 
 
 def main(argv=None) -> int:
@@ -302,4 +322,4 @@ def main(argv=None) -> int:
     return run_cli(parse_and_run, argv, final=argv is None)
 
 
-__all__ = ["add_parser", "command", "main"]
+__all__ = ["add_parser", "command", "main", "summary_line"]

@@ -105,6 +105,8 @@ def build(cfg: CompareConfig, directory: Path, results: dict[str, Any]) -> dict[
                         "tuned_gains" if variant == "tuned" else "default_gains"
                     ]
                     e["gain_values"] = source[kind]
+                    if variant == "tuned":  # how its tuning stopped (converged or not)
+                        e["tuning"] = results[plant]["tuning"][kind]
                 if "nlga" in cfg.kinds and kind != "nlga":
                     both = oks[kind] & oks["nlga"]
                     e["vs_nlga"] = {}
@@ -120,6 +122,33 @@ def build(cfg: CompareConfig, directory: Path, results: dict[str, Any]) -> dict[
         rows.sort(key=lambda e: e["tracking_rmse"]["mean"] if e["failed"] < e["runs"] else math.inf)
         board["plants"][plant] = rows
     return board
+
+
+NOT_CONVERGED = "not converged"
+"""The mark of a tuned row whose tuning stopped without converging (the step budget, or
+rejected steps): its gains are where the tuner was, not an optimum."""
+
+
+def _not_converged(e: dict[str, Any]) -> bool:
+    return bool(e.get("tuning")) and not e["tuning"]["converged"]
+
+
+def _stopped_note(board: dict[str, Any]) -> str | None:
+    """The sentence under a table that has non-converged tunings (``None`` if none has)."""
+    rows = [e for rows in board["plants"].values() for e in rows if _not_converged(e)]
+    if not rows:
+        return None
+    budget = board["settings"]["tune_steps"]
+    at_budget = sum(e["tuning"]["steps_taken"] >= e["tuning"]["steps"] for e in rows)
+    why = (
+        f"stopped at the {budget}-step budget"
+        if at_budget == len(rows)
+        else "stopped at the step budget or on rejected steps (tuned.json says which)"
+    )
+    return (
+        f"{NOT_CONVERGED}: the tuning {why} without converging; its gains are where the "
+        "optimiser was then, not an optimum (more `--tune-steps` may move them)."
+    )
 
 
 def _fmt(x, digits=4) -> str:
@@ -173,14 +202,19 @@ def markdown(board: dict[str, Any], units: dict[str, tuple[str, str]]) -> str:
             )
             fl, fh = e["failure_rate_ci"]
             mean = f"{_fmt(t['mean'])} [{_fmt(lo, 3)}, {_fmt(hi, 3)}]"
+            gains = e["gains"] + (f" ({NOT_CONVERGED})" if _not_converged(e) else "")
             out.append(
-                f"| {e['estimator']} | {e['gains']} | {mean} "
+                f"| {e['estimator']} | {gains} | {mean} "
                 f"| {_fmt(t['p95'])} | {vs_txt} | {_fmt(e['compensator_estimate_rmse']['mean'])} "
                 f"| {_fmt(e['control_effort']['mean'])} | {_fmt(e['control_variation']['mean'])} "
                 f"| {e['failed']}/{e['runs']} [{100 * fl:.1f}, {100 * fh:.1f}] % "
                 f"| {_fmt(e['ageing_slope'], 3)} |"
             )
         out.append("")
+        note = _stopped_note({**board, "plants": {plant: rows}})
+        if note:
+            out.append(note)
+            out.append("")
         gains = [e for e in rows if e.get("gain_values")]
         if gains:
             out.append(
@@ -224,6 +258,7 @@ def summary_table(board: dict[str, Any], units: dict[str, tuple[str, str]]) -> l
                 d, t = rows[(kind, "default")], rows[(kind, "tuned")]
                 cells.append(
                     f"{_fmt(d['tracking_rmse']['mean'])} → {_fmt(t['tracking_rmse']['mean'])}"
+                    + (f" ({NOT_CONVERGED})" if _not_converged(t) else "")
                 )
                 e, ref = t, nlga
             vs = e.get("vs_nlga", {}).get("tracking_rmse")
@@ -240,6 +275,9 @@ def summary_table(board: dict[str, Any], units: dict[str, tuple[str, str]]) -> l
         "nlga's (tuned) mean, with its BCa bootstrap 95 % interval (none and oracle: against "
         "nlga at its defaults). Negative: better than nlga.",
     ]
+    note = _stopped_note(board)
+    if note:
+        lines += ["", note]
     return lines
 
 
@@ -265,6 +303,8 @@ def write(directory: Path, board: dict[str, Any]) -> None:
     header += ["ageing_slope", "ageing_slope_lo", "ageing_slope_hi"]
     for m in PAIRED:
         header += [f"{m}_minus_nlga", f"{m}_minus_nlga_lo", f"{m}_minus_nlga_hi"]
+    # Tuned rows: whether the tuning converged, its steps and why it stopped (others empty).
+    header += ["tuning_converged", "tuning_steps_taken", "tuning_stopped_because"]
     w.writerow(header)
     for plant, rows in board["plants"].items():
         for e in rows:
@@ -284,6 +324,8 @@ def write(directory: Path, board: dict[str, Any]) -> None:
             for m in PAIRED:
                 v = e.get("vs_nlga", {}).get(m)
                 row += ["", "", ""] if v is None else [v["mean"], *v["ci"]]
+            t = e.get("tuning")
+            row += [None] * 3 if not t else [t["converged"], t["steps_taken"], t["reason"]]
             w.writerow(["" if x is None else x for x in row])
     atomic_write_bytes(directory / "leaderboard.csv", buf.getvalue().encode())
     units = {}
@@ -300,7 +342,6 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxftc import plants
     from montecarlo.report import COLORS
 
     written = []
@@ -312,9 +353,27 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
         atomic_write_bytes(path, buf.getvalue())
         written.append(str(path.relative_to(directory)))
 
+    save(ecdf_figure(cfg, directory), directory / "ecdf_tracking_rmse.png")
+    save(gains_figure(cfg, board), directory / "tuned_gains.png")
+    for plant in cfg.plants:
+        fig = _estimates_figure(plt, cfg, directory / plant, COLORS)
+        save(fig, directory / plant / "estimates.png")
+    return written
+
+
+def ecdf_figure(cfg: CompareConfig, directory: Path):
+    """The empirical distribution of the tracking RMSE over the held-out runs, per plant (one
+    panel each) and estimator, tuned (solid) and at the defaults (dashed), on a logarithmic
+    axis with labelled ticks. Returns the figure (``matplotlib.figure.Figure``)."""
+    import matplotlib.pyplot as plt
+
+    from jaxftc import plants
+    from montecarlo.report import COLORS
+
     n = len(cfg.plants)
     fig, axes = plt.subplots(1, n, figsize=(5 * n, 4), squeeze=False)
     for ax, plant in zip(axes[0], cfg.plants, strict=True):
+        seen = []
         for variant, style in (("default", "--"), ("tuned", "-")):
             runs = _runs(directory / plant / variant)
             for kind in cfg.kinds:
@@ -323,6 +382,7 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
                 ok = runs[f"{kind}.status"] == "ok"
                 x = np.sort(runs[f"{kind}.tracking_rmse"][ok])
                 if x.size:
+                    seen.append(x[x > 0])  # the tick range: what a log axis shows
                     label = kind if (variant == "tuned" or kind in REFERENCES) else None
                     ax.step(
                         x,
@@ -333,18 +393,56 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
                         label=label,
                         lw=1.2,
                     )
-        ax.set_xscale("log")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        values = np.concatenate(seen) if seen else np.zeros(0)
+        if values.size:
+            log_ticks(ax, float(values.min()), float(values.max()))
         ax.set_xlabel(f"tracking RMSE ({plants.get(plant).output_unit})")
         ax.set_ylabel("fraction of runs")
         ax.set_title(f"{plant} (solid tuned, dashed default)")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    save(fig, directory / "ecdf_tracking_rmse.png")
+    return fig
 
+
+def log_ticks(ax, low: float, high: float) -> None:
+    """The x axis of ``ax`` logarithmic over data in ``[low, high]`` (positive), with at least
+    three labelled ticks: the decades where the data span several, else 1, 2 and 5 or every
+    integer times a decade, and evenly spaced values where even those are too few (a span
+    under a factor of about 1.5)."""
+    import matplotlib.ticker as ticker
+
+    every = tuple(float(k) for k in range(1, 10))
+    ax.set_xscale("log")
+    for subs in ((1.0,), (1.0, 2.0, 5.0), every):
+        locator = ticker.LogLocator(subs=subs, numticks=12)
+        ticks = locator.tick_values(low, high)
+        if np.count_nonzero((ticks >= low) & (ticks <= high)) >= 3:
+            break
+    else:
+        locator = ticker.MaxNLocator(5)
+    ax.xaxis.set_major_locator(locator)
+    # Every tick the locator gives is labelled (the default labels only decades).
+    ax.xaxis.set_major_formatter(
+        ticker.LogFormatterSciNotation(labelOnlyBase=False, minor_thresholds=(np.inf, np.inf))
+    )
+    ax.xaxis.set_minor_locator(ticker.LogLocator(subs=every, numticks=12))
+    ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+
+
+def gains_figure(cfg: CompareConfig, board: dict[str, Any]):
+    """Each tuned gain against its default, ``log10(tuned / default)``, per plant (one panel
+    each), within the tuning's box (dotted); the bars of a tuning that did not converge are
+    hatched (its gains are where the optimiser stopped, not an optimum). Returns the figure."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from montecarlo.report import COLORS
+
+    n = len(cfg.plants)
     fig, axes = plt.subplots(1, n, figsize=(5 * n, 4), squeeze=False)
+    any_stopped = False
     for ax, plant in zip(axes[0], cfg.plants, strict=True):
-        labels, ratios, colors = [], [], []
+        labels, ratios, colors, hatches = [], [], [], []
         for e in board["plants"][plant]:
             if e["gains"] != "tuned":
                 continue
@@ -353,11 +451,18 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
                 for r in board["plants"][plant]
                 if r["estimator"] == e["estimator"] and r["gains"] == "default"
             )["gain_values"]
+            stopped = _not_converged(e)
+            any_stopped |= stopped
             for k, v in e["gain_values"].items():
                 labels.append(k)
                 ratios.append(v / default[k])
                 colors.append(COLORS.get(e["estimator"]))
-        ax.barh(range(len(labels)), np.log10(ratios), color=colors)
+                hatches.append("//" if stopped else None)
+        bars = ax.barh(range(len(labels)), np.log10(ratios), color=colors)
+        for bar, hatch in zip(bars, hatches, strict=True):
+            if hatch:
+                bar.set_hatch(hatch)
+                bar.set_edgecolor("0.2")
         ax.set_yticks(range(len(labels)), labels, fontsize=7)
         ax.axvline(0, color="k", lw=0.8)
         lim = math.log10(cfg.bound_factor)
@@ -366,12 +471,15 @@ def plots(cfg: CompareConfig, directory: Path, board: dict[str, Any], scenarios)
         ax.set_xlabel("log10(tuned / default)  (dotted: the box)")
         ax.set_title(plant)
     fig.tight_layout()
-    save(fig, directory / "tuned_gains.png")
-
-    for plant in cfg.plants:
-        fig = _estimates_figure(plt, cfg, directory / plant, COLORS)
-        save(fig, directory / plant / "estimates.png")
-    return written
+    if any_stopped:  # under the panels (a saved figure's tight box takes it in)
+        note = Patch(
+            facecolor="white",
+            edgecolor="0.2",
+            hatch="//",
+            label=f"hatched: tuning {NOT_CONVERGED} (the gains where the optimiser stopped)",
+        )
+        fig.legend(handles=[note], loc="upper center", bbox_to_anchor=(0.5, 0.0), fontsize=8)
+    return fig
 
 
 def _estimates_figure(plt, cfg: CompareConfig, pdir: Path, colors):

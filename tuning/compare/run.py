@@ -18,7 +18,8 @@ Layout of ``DIR``::
     <plant>/default/, <plant>/tuned/  jaxftc montecarlo's output (runs.csv, summary.json, ...)
     leaderboard.md/.json/.csv, *.png, run.json   written when every job is done
     jobs/<job>.json                 how long each job took, and which process computed it
-    claims/<job>.claim              while a process computes the job (its pid)
+    claims/<job>.claim              while a process computes the job (its pid; the folder
+                                    is removed when the comparison is done)
 
 The jobs (a tuning; a Monte Carlo, which waits for its plant's tunings) are shared by the
 processes of the layout (:mod:`jaxftc.cli.layout`; :func:`work`): each claims whole jobs through
@@ -131,6 +132,27 @@ def identity_toml(cfg: CompareConfig, tables: dict) -> str:
         f"# the scenario and tool tables given (JSON): {json.dumps(tables, sort_keys=True)}"
     )
     return "\n".join(lines) + "\n"
+
+
+def tuning_status(report: dict) -> dict[str, Any]:
+    """How a tuning (its ``tuned.json``) stopped: ``converged``, ``reason``, ``steps_taken``
+    and the budget ``steps``."""
+    o = report["optimisation"]
+    return {
+        "converged": bool(o["converged"]),
+        "reason": o["reason"],
+        "steps_taken": int(o["steps_taken"]),
+        "steps": int(report["settings"]["steps"]),
+    }
+
+
+def not_converged(status: dict[str, Any]) -> str | None:
+    """``None`` for a converged tuning, else what stopped it, in words."""
+    if status["converged"]:
+        return None
+    if status["steps_taken"] >= status["steps"]:
+        return f"not converged (stopped at the {status['steps']}-step budget)"
+    return f"not converged ({status['reason']})"
 
 
 VARIANTS = ("default", "tuned")
@@ -323,9 +345,12 @@ class _Comparison:
             report = self.report(job)
             h = report["evaluation"]["heldout_exact"]
             gains = ", ".join(f"{k.split('.', 1)[1]} = {v:.4g}" for k, v in report["tuned"].items())
+            runs = report["settings"]["heldout_batch"]
+            stopped = not_converged(tuning_status(report))
             return (
-                f"{job.plant}: {job.what} tuned {gains} (training objective "
-                f"{h['initial']['objective']:.4g} -> {h['tuned']['objective']:.4g} held out){tail}"
+                f"{job.plant}: {job.what} tuned {gains}; its objective on {runs} held-out runs "
+                f"{h['initial']['objective']:.4g} at the default gains -> "
+                f"{h['tuned']['objective']:.4g} tuned" + (f"; {stopped}" if stopped else "") + tail
             )
         return f"{job.plant}: Monte Carlo of {self.cfg.runs} runs, {job.what} gains{tail}"
 
@@ -486,6 +511,9 @@ def compare(
         base = job_set.base[plant]
         results[plant] = {
             "tuned_gains": job_set.tuned(plant),
+            "tuning": {
+                k: tuning_status(job_set.report(Job(plant, "tune", k))) for k in cfg.estimators
+            },
             "default_gains": {
                 kind: {name: scenario_value(base, name) for name in tuned_gains(kind, base)}
                 for kind in cfg.estimators
@@ -511,4 +539,13 @@ def compare(
     leaderboard.write(directory, board)
     leaderboard.plots(cfg, directory, board, scenarios)
     write_json(directory / "run.json", board["record"])
+    # Every job is done and its claim removed (by the outputs' time the others have ended).
+    _remove_if_empty(directory / "claims")
     return board
+
+
+def _remove_if_empty(path: Path) -> None:
+    try:
+        path.rmdir()
+    except OSError:  # absent, or not empty
+        pass
