@@ -348,11 +348,11 @@ def test_leaderboard_numbers_are_the_monte_carlo_runs(small):
     assert tuned["objective"]["weights"]["compensator_estimate"] == 1.0
 
 
-def test_compare_resumes_without_recomputing(small):
+def test_compare_resumes_without_recomputing(small, capsys):
     """A rerun of the same command finds every job done (the tuned.json and Monte Carlo
     outputs are not rewritten) and rebuilds the same leaderboard; a half-done Monte Carlo
-    (summary removed) is completed from its chunks. The rerun is in this process, and gives
-    the cores back when it returns."""
+    (summary removed) is completed from its chunks, and the rerun says that it resumes, from
+    where. The rerun is in this process, and gives the cores back when it returns."""
     import os
 
     out, argv, _ = small
@@ -361,7 +361,13 @@ def test_compare_resumes_without_recomputing(small):
     stamp = tuned.stat().st_mtime_ns
     (out / "two_mass" / "tuned" / "summary.json").unlink()
     cores = os.sched_getaffinity(0)
+    capsys.readouterr()
     assert _main([*argv, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert (
+        f"compare: resuming {out}: 3 of 4 jobs done; continuing from their saved steps and "
+        "chunks: two_mass tuned Monte Carlo\n"
+    ) in err, err
     assert os.sched_getaffinity(0) == cores
     assert tuned.stat().st_mtime_ns == stamp
     again = json.loads((out / "leaderboard.json").read_text())

@@ -152,9 +152,10 @@ COMPARE += ["--set", "plant.kind=two_mass"]
 
 
 def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tmp_path):
-    """Ctrl-C once the first tuning is saved, the other process still tuning: exit 130 with one
-    line, no process of the comparison left; the rerun keeps the saved tuning (not rewritten)
-    and completes the leaderboard."""
+    """Ctrl-C once the first tuning is saved, the other process still tuning: exit 130, the
+    last line saying how to continue, no process of the comparison left; the rerun says that
+    it resumes and from where (the jobs done, the tunings begun), keeps the saved tuning (not
+    rewritten) and completes the leaderboard."""
     out = tmp_path / "cmp"
     two = ["--local-processes", str(min(2, len(os.sched_getaffinity(0))))]
     proc = _start("tuning.compare.cli", [*COMPARE, *two, "--out", str(out)])
@@ -164,7 +165,11 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     stamp = first.stat().st_mtime_ns
     rc, err = _interrupt(proc)
     assert rc == 130, err
-    assert "Traceback" not in err and err.rstrip().endswith("jaxftc: interrupted"), err
+    last = err.rstrip().splitlines()[-1]
+    assert "Traceback" not in err and last == (
+        f"jaxftc: interrupted (finished jobs and saved steps kept in {out}; the same command "
+        "continues)"
+    ), err
     # The other process got the interrupt too, also where the first one quit at once (a
     # Ctrl-C during an import): it stops at its next Python step, within seconds.
     t0 = time.monotonic()
@@ -172,6 +177,11 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
         time.sleep(0.1)
     assert _processes_of(out) == [], _processes_of(out)
     assert not (out / "leaderboard.json").exists()
+    # What the rerun finds: the tunings done, and those begun (their saved steps).
+    done = sorted(p.parent.name for p in tuned.glob("*/tuned.json"))
+    begun = [k for k in ("nlga", "eso", "dob") if (tuned / k / "checkpoint.json").exists()]
+    begun = [k for k in begun if k not in done]
+    assert done, "no tuning done before the interrupt"
     rerun = subprocess.run(
         [sys.executable, "-m", "tuning.compare", *COMPARE, *two, "--out", str(out)],
         capture_output=True,
@@ -179,9 +189,15 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
         timeout=900,
     )
     assert rerun.returncode == 0, rerun.stderr
+    said = f"compare: resuming {out}: {len(done)} of 5 jobs done"
+    if begun:
+        said += "; continuing from their saved steps and chunks: " + ", ".join(
+            f"two_mass tuning of {k}" for k in begun
+        )
+    assert said in rerun.stderr.splitlines(), rerun.stderr
     assert first.stat().st_mtime_ns == stamp
     assert len(list(tuned.glob("*/tuned.json"))) == 3
-    assert (out / "leaderboard.json").exists() and not list((out / "claims").glob("*.claim"))
+    assert (out / "leaderboard.json").exists() and not (out / "claims").exists()
 
 
 def test_simulate_interrupted_exits_130_without_a_traceback(tmp_path):
@@ -218,11 +234,14 @@ def _evaluations(path: Path) -> int:
         return 0
 
 
-def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_result(tmp_path):
+def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_result(
+    tmp_path, capsys
+):
     """Ctrl-C during the optimisation: exit 130 with one line, the checkpoint keeps the steps
-    done; ``--resume`` completes the run, and its result is the uninterrupted run's (same
-    seed): the saved objective values and gradients are replayed, so the optimiser's state is
-    rebuilt exactly. Tolerance: 1e-12 relative (the values are in fact bitwise equal)."""
+    done; ``--resume`` says that it resumes and from which step, completes the run, and its
+    result is the uninterrupted run's (same seed): the saved objective values and gradients
+    are replayed, so the optimiser's state is rebuilt exactly. Tolerance: 1e-12 relative (the
+    values are in fact bitwise equal)."""
     from tuning.cli import main as tune_main
 
     out, whole = tmp_path / "tune", tmp_path / "whole"
@@ -255,7 +274,12 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
     assert 3 <= done < 41 and not saved["complete"] and len(saved["history"]) == done
     assert not (out / "tuned.json").exists()
 
-    assert tune_main(["--resume", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert tune_main(["--resume", str(out)]) == 0
+    head = capsys.readouterr().err.splitlines()[0]
+    assert head.startswith("tuning ") and head.endswith(
+        f"; resuming {out}: steps 0 to {done - 1} saved"
+    ), head
     resumed = json.loads((out / "tuned.json").read_text())
     straight = json.loads((whole / "tuned.json").read_text())
     assert resumed["resumed"] and not straight["resumed"]

@@ -381,7 +381,7 @@ def tune(
         f"{scenario.simulation.duration:g} s, objective window {list(scenario.window)} s, "
         f"smoothing {smoothing:g} {velocity_unit(scenario)}, "
         f"{'runs drawn from the distribution' if dist is not None else 'fixed scenario'}"
-        + (f"; resuming {len(saved['evaluations'])} saved steps" if saved else "")
+        + (f"; {_resuming_text(out, saved)}" if saved else "")
     )
     t_start = time.perf_counter()
     last = [t_start]
@@ -627,6 +627,14 @@ def tune(
         memo.data["complete"] = True
         memo.save()
     return report
+
+
+def _resuming_text(out, saved: dict) -> str:
+    """Where a resumed run starts: the steps (numbered 0, the start, on) and grid points that
+    its checkpoint holds, replayed instead of computed."""
+    steps, grid = len(saved["evaluations"]), len(saved.get("grid", []))
+    text = f"resuming {out}: " + (f"steps 0 to {steps - 1} saved" if steps else "no step saved")
+    return text + (f", and {grid} grid points" if grid else "")
 
 
 def _values_text(params: ParameterSet, values) -> str:

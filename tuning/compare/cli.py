@@ -4,8 +4,11 @@ For each plant and estimator: tune the estimator's gains with ``jaxftc tune``'s 
 same objective, training runs and step budget for every one; then evaluate every estimator,
 tuned and at its defaults, on the same held-out ``jaxftc montecarlo`` runs (common random
 numbers), with the friction-ageing analysis. Writes ``leaderboard.md``, ``leaderboard.json``,
-``leaderboard.csv`` and plots in ``--out``. Rerun the same command (or ``--resume DIR``) to
-continue an interrupted comparison.
+``leaderboard.csv`` and plots in ``--out``.
+
+Ctrl-C stops at the next tuning step or Monte Carlo chunk (exit code 130; a second Ctrl-C quits
+at once): the same command (or ``--resume DIR`` with the same options) continues the
+comparison, keeping the finished jobs and the saved steps and chunks of those begun.
 
 Settings: the ``[compare]`` table (see :mod:`tuning.compare.config`) and the options below
 (which win). ``--config`` gives a scenario (and its ``[montecarlo]`` table) for its own plant;
@@ -21,6 +24,7 @@ from pathlib import Path
 from jaxftc.cli import layout
 from jaxftc.cli.commandline import (
     ArgumentParser,
+    SafeInterrupts,
     add_scenario_options,
     enable_dtype,
     load_scenario_args,
@@ -263,17 +267,21 @@ def _command(args, processes: int) -> int:
     def start_others(n: int):
         return layout.LocalProcesses(lambda i: worker_argv(args, out, i), n)
 
-    board = compare(
-        cfg,
-        scenarios,
-        mc_tables,
-        out,
-        resume=resume,
-        progress=not args.no_progress,
-        tables=tables,
-        processes=processes,
-        start_others=start_others if processes > 1 else None,
-    )
+    # The same command line continues (a rerun finds this comparison in its directory).
+    note = f"finished jobs and saved steps kept in {out}; the same command continues"
+    with SafeInterrupts("compare", note=note, announce_after=2.0) as interrupts:
+        board = compare(
+            cfg,
+            scenarios,
+            mc_tables,
+            out,
+            resume=resume,
+            progress=not args.no_progress,
+            tables=tables,
+            processes=processes,
+            start_others=start_others if processes > 1 else None,
+            check_interrupt=interrupts.check,
+        )
     if args.json:
         print(Path(out, "leaderboard.json").read_text(), end="")
     else:

@@ -27,7 +27,9 @@ processes of the layout (:mod:`jaxftc.cli.layout`; :func:`work`): each claims wh
 only, and every process runs the same one-device programs, so the layout changes no result.
 
 A job whose output is complete is not recomputed: after an interruption, the same command
-(or ``--resume DIR``) continues where it stopped, and the Monte Carlo resumes chunk by chunk.
+(or ``--resume DIR``) continues where it stopped, and says from where: a tuning resumes from
+its saved steps (replayed, so that it ends as the uninterrupted one), a Monte Carlo from its
+saved chunks.
 """
 
 from __future__ import annotations
@@ -88,8 +90,12 @@ def _stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def claim(directory: Path, cfg: CompareConfig, tables: dict, resume: bool) -> None:
-    """Make ``directory`` the home of this comparison or refuse (never overwrite)."""
+def claim(directory: Path, cfg: CompareConfig, tables: dict, resume: bool) -> bool:
+    """Make ``directory`` the home of this comparison or refuse (never overwrite).
+
+    Returns:
+        Whether ``directory`` held this comparison already (what is done there is kept).
+    """
     stored = directory / "compare.toml"
     text = identity_toml(cfg, tables)
     flag = "--resume" if resume else "--out"
@@ -107,7 +113,7 @@ def claim(directory: Path, cfg: CompareConfig, tables: dict, resume: bool) -> No
                 f"{flag} {str(directory)!r}: holds a different comparison (see its "
                 "compare.toml); use another directory"
             )
-        return
+        return True
     if resume:
         raise ScenarioError(f"--resume {str(directory)!r}: no comparison there (no compare.toml)")
     if directory.exists() and any(directory.iterdir()):
@@ -116,6 +122,7 @@ def claim(directory: Path, cfg: CompareConfig, tables: dict, resume: bool) -> No
         )
     directory.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(stored, text.encode())
+    return False
 
 
 def identity_toml(cfg: CompareConfig, tables: dict) -> str:
@@ -190,10 +197,12 @@ class _Comparison:
     and claiming them (a claim file per job, created atomically, holding the claimer's pid)
     when several processes share them."""
 
-    def __init__(self, cfg, scenarios, montecarlo_table, directory: Path, process: int):
+    def __init__(self, cfg, scenarios, montecarlo_table, directory: Path, process: int, check=None):
         import montecarlo
 
         self.cfg, self.directory, self.process = cfg, directory, process
+        # Called at the jobs' safe points (after each tuning step and Monte Carlo chunk).
+        self.check = check
         self.table = montecarlo_table
         self.jobs = jobs(cfg)
         self._done: set[Job] = set()
@@ -235,6 +244,14 @@ class _Comparison:
         if finished:
             self._done.add(job)  # a finished job's outputs are not removed
         return finished
+
+    def begun(self, job: Job) -> bool:
+        """Not done, but partly on disk: a tuning's saved steps (``checkpoint.json``), a Monte
+        Carlo's chunks (``config.toml`` and ``chunks/``), from which the job continues."""
+        if self.done(job):
+            return False
+        out = self.output(job)
+        return (out / ("checkpoint.json" if job.stage == "tune" else "config.toml")).exists()
 
     def blocked(self, job: Job) -> bool:
         """A Monte Carlo whose plant has a tuning not done yet."""
@@ -295,13 +312,18 @@ class _Comparison:
             grid=0,
         )
         scenario = base.with_overrides({"compensator.kind": job.what})
+        out = self.output(job)
         tuning.tune(
             scenario,
             config,
             self.dist[job.plant],
-            self.output(job),
+            out,
             log=None,
             record=record(scenario, seed=cfg.seed),
+            # The steps an interrupted tuning saved are replayed, not recomputed: the result
+            # is the uninterrupted one's (tuning.tune's checkpoint).
+            resume=(out / "checkpoint.json").exists(),
+            check_interrupt=self.check,
         )
 
     def tuned(self, plant: str) -> dict[str, dict[str, float]]:
@@ -326,7 +348,13 @@ class _Comparison:
         )
         mc = montecarlo.from_tables(scenario, table)
         mdir = self.output(job)
-        montecarlo.run(mc, mdir, resume=(mdir / "config.toml").exists(), progress=False)
+        montecarlo.run(
+            mc,
+            mdir,
+            resume=(mdir / "config.toml").exists(),
+            progress=False,
+            check_interrupt=self.check,
+        )
 
     def records(self) -> dict[Job, dict]:
         """The record (time, process) of every job that has one."""
@@ -370,7 +398,7 @@ def work(
     Returns:
         How many jobs this process computed.
     """
-    job_set = _Comparison(cfg, scenarios, montecarlo_table, Path(directory), process)
+    job_set = _Comparison(cfg, scenarios, montecarlo_table, Path(directory), process, check)
     check = check or (lambda: None)
     computed = 0
     while True:
@@ -407,6 +435,7 @@ def compare(
     tables: dict | None = None,
     processes: int = 1,
     start_others: Callable[[int], Any] | None = None,
+    check_interrupt: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Tune and evaluate every estimator on every plant; write the leaderboard.
 
@@ -425,6 +454,10 @@ def compare(
             :func:`work`), once this directory holds the comparison; returns an object with
             ``running()``, ``stop()`` and ``failures()``
             (:class:`jaxftc.cli.layout.LocalProcesses`). Without it the jobs run here.
+        check_interrupt: called where stopping is safe (after each tuning step, Monte Carlo
+            chunk and job, while waiting for the others, between the outputs): it raises
+            (``KeyboardInterrupt``) to stop, with what is finished on disk
+            (:class:`jaxftc.cli.commandline.SafeInterrupts`).
 
     Returns:
         The leaderboard (as in ``leaderboard.json``).
@@ -434,16 +467,19 @@ def compare(
     from . import leaderboard
 
     say = log or (lambda _: None)
+    check = check_interrupt or (lambda: None)
     directory = Path(directory)
-    claim(directory, cfg, tables or {}, resume)
+    existed = claim(directory, cfg, tables or {}, resume)
     t_start = time.perf_counter()
-    job_set = _Comparison(cfg, scenarios, montecarlo_table, directory, 0)
+    job_set = _Comparison(cfg, scenarios, montecarlo_table, directory, 0, check_interrupt)
     for plant in cfg.plants:
         pdir = directory / plant
         pdir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(pdir / "scenario.toml", job_set.base[plant].to_toml().encode())
     job_set.clear_claims()  # those an interrupted comparison left
     left = sum(not job_set.done(j) for j in job_set.jobs)
+    if existed:
+        say(resuming_text(job_set, directory))
     processes = max(min(processes, left), 1) if start_others is not None else 1
     others = start_others(processes) if processes > 1 else None
     layout_line = layout.layout_text(processes, len(jax.devices()))
@@ -480,12 +516,14 @@ def compare(
                 job_set.run(job)
                 took = True
                 announce()
+                check()
             announce()
             if len(announced) == len(job_set.jobs):
                 break
             if others is not None and others.running():
                 if not took:
                     time.sleep(0.2)
+                    check()
                 continue
             # Nobody else computes: what is left was claimed by a process that stopped
             # (its claim stays) or waits on such a job; compute it here.
@@ -536,12 +574,29 @@ def compare(
         jobs_computed_by_process=dict(computed_by),
     )
     board["timing_s"] = {job.name: r["seconds"] for job, r in records.items()}
+    check()
     leaderboard.write(directory, board)
+    check()
     leaderboard.plots(cfg, directory, board, scenarios)
     write_json(directory / "run.json", board["record"])
     # Every job is done and its claim removed (by the outputs' time the others have ended).
     _remove_if_empty(directory / "claims")
     return board
+
+
+def resuming_text(job_set: _Comparison, directory: Path) -> str:
+    """What a rerun finds in ``directory``: how many jobs are done, and begun."""
+    total = len(job_set.jobs)
+    done = sum(job_set.done(j) for j in job_set.jobs)
+    begun = [j for j in job_set.jobs if job_set.begun(j)]
+    text = f"compare: resuming {directory}: {done} of {total} jobs done"
+    if begun:
+        what = ", ".join(
+            f"{j.plant} {'tuning of ' + j.what if j.stage == 'tune' else j.what + ' Monte Carlo'}"
+            for j in begun
+        )
+        text += f"; continuing from their saved steps and chunks: {what}"
+    return text
 
 
 def _remove_if_empty(path: Path) -> None:
