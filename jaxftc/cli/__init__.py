@@ -9,8 +9,8 @@ matplotlib's Agg backend). Importing it in a command's own process makes a Ctrl-
 imports one line and exit code 130 (:func:`~jaxftc.cli.interrupts.quit_while_importing`); a
 program that imports it keeps its own SIGINT handling.
 
-Subcommands of jaxftc itself: ``simulate``, ``reproduce``, ``scenario``. Tools built on jaxftc
-(``montecarlo``, ``tune``, ``compare``) add theirs through the
+Subcommands of jaxftc itself: ``simulate``, ``reproduce``, ``scenario``, ``export``. Tools
+built on jaxftc (``montecarlo``, ``tune``, ``compare``) add theirs through the
 ``jaxftc.commands`` entry-point group: each entry point names a function
 ``add_parser(subparsers)`` that adds a subparser and sets ``func(args) -> int`` as its default.
 The scenario sections a tool owns (tables of the same TOML that jaxftc does not read, like
@@ -200,6 +200,71 @@ def _cmd_reproduce(args) -> int:
     return reproduce_main(args)
 
 
+def _cmd_export(args) -> int:
+    from jaxftc import estimators
+    from jaxftc.scenario import ScenarioError
+
+    scenario, _ = load_scenario_args(args, tool_sections())
+    kind, plant = args.estimator, scenario.plant_model
+    linear = ("eso", "dob", "kalman")
+    if kind not in estimators.kinds() or not estimators.get(kind).buildable or kind == "none":
+        valid = linear if args.format == "control" else estimators.buildable()
+        what = {
+            "oracle": "the true friction, which no controller can read",
+            "none": ("no compensation, nothing to export"),
+        }.get(kind, "unknown")
+        raise ScenarioError(
+            f"--estimator {printable(kind)!r}: {what} (exportable: {', '.join(valid)})"
+        )
+    if args.format == "control" and kind not in linear:
+        raise ScenarioError(
+            f"--estimator {kind!r}: not linear, --format control exports "
+            f"{', '.join(linear)} (use --format c)"
+        )
+    if args.format == "c":
+        files = (
+            f"jaxftc_{kind}.h",
+            f"jaxftc_{kind}.c",
+            f"jaxftc_{plant.name}_channel.h",
+            f"jaxftc_{plant.name}_channel.c",
+            "golden.csv",
+            f"test_{kind}.c",
+        )
+    else:
+        files = (f"{kind}.npz", "closed_loop.npz", "loop_gain.npz")
+    out = output_directory(args.out, "--out", files=files)
+    enable_dtype("float64")
+
+    import jax.numpy as jnp
+
+    from jaxftc import export
+    from jaxftc.rollout import build
+
+    loop = build(scenario, jnp.float64)
+    try:
+        export.check(loop, kind, args.format)
+    except export.ExportError as e:
+        raise ScenarioError(f"--{e}") from None
+    if args.format == "c":
+        _, record = export.write_c(loop, kind, out, args.dtype)
+        sources = f"test_{kind}.c jaxftc_{kind}.c jaxftc_{plant.name}_channel.c"
+        print(
+            f"{kind} ({args.dtype}) for {plant.name}, T = {float(loop.params.sample_time):g} s, "
+            f"golden vectors of {len(record.time)} samples -> {out} "
+            f"(check: cc -std=c99 -O2 {sources} -lm -o test_{kind} && ./test_{kind})",
+            file=sys.stderr,
+        )
+    else:
+        export.write_control(loop, kind, out)
+        system = export.statespace(loop, kind)
+        print(
+            f"{kind} for {plant.name}: discrete state space, {system.nstates} states, "
+            f"dt = {system.dt:g} s (inputs y, M2; output F_hat); the linearised loop -> {out}",
+            file=sys.stderr,
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from jaxftc import plants
     from jaxftc.scenario import DEFAULT_PLANT
@@ -239,6 +304,39 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"plant: {', '.join(plants.names())} (or one registered from Python)",
     )
     p.set_defaults(func=_cmd_scenario)
+
+    p = sub.add_parser(
+        "export",
+        help="an estimator with the scenario's gains as C code or python-control systems",
+        description="Write an estimator with the scenario's (tuned) gains for the controller "
+        "that runs the machine: C99 code (a state struct, a const parameter struct, init, "
+        "estimate, update; the plant's channel y, M1, M2; golden vectors from a closed-loop "
+        "run and a test program), or a linear estimator and the linearised loop as "
+        "state-space matrices (NPZ: A, B, C, D, dt, names).",
+    )
+    add_scenario_options(p)
+    p.add_argument(
+        "--estimator",
+        required=True,
+        metavar="KIND",
+        help="the estimator: nlga, model, eso, dob, kalman, super_twisting (or one registered "
+        "from Python); required, no default",
+    )
+    p.add_argument(
+        "--format",
+        default="c",
+        choices=("c", "control"),
+        help="c: C99 code and golden vectors; control: discrete state space of a linear "
+        "estimator (eso, dob, kalman) and the linearised closed loop, as NPZ",
+    )
+    p.add_argument(
+        "--dtype",
+        default="float64",
+        choices=("float64", "float32"),
+        help="floating type of the C code (double or float); the golden vectors are float64",
+    )
+    p.add_argument("--out", default="out/export", metavar="DIR", help="output directory")
+    p.set_defaults(func=_cmd_export)
 
     for add in tool_commands():
         add(sub)

@@ -1,0 +1,265 @@
+"""Linear estimators and the linearised loop as python-control systems.
+
+A linear estimator's ``update`` is a linear map of its state and the channel's ``y``, ``M2`` once
+``M1`` is held constant and the leaves that do not depend on the signals (the ``started`` flag,
+the held ``M1``, the Kalman filter's covariance) sit at their steady values. Its matrices are
+``jax.jacfwd`` of that map, exact for a linear map; :func:`statespace` checks the map is linear
+(the Jacobians are the same at random points, and no offset) and refuses otherwise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..nlga import plant_output
+from .c import EstimatorModel, _float64, _leaf_names
+
+LINEAR = ("eso", "dob", "kalman")
+"""The shipped estimators whose update is linear in ``y`` and ``M2`` for a constant ``M1``
+(``kalman``: at its steady-state covariance)."""
+
+
+class NonlinearEstimator(ValueError):
+    """The estimator's update is not a linear map of its state and ``(y, M2)``."""
+
+
+def channel_m1(loop) -> float:
+    """``M1`` of ``loop``'s nominal model at its equilibrium (signed), the constant ``M1`` of
+    :func:`statespace`."""
+    plant = loop.config.plant
+    nominal = _float64(loop.params.nominal)
+    x0, _ = plant.equilibrium(nominal)
+    x0 = tuple(jnp.asarray(np.float64(v)) for v in np.asarray(x0, np.float64))
+    return float(plant_output(plant).m1(x0, nominal))
+
+
+def _flat_update(model: EstimatorModel, m1: float):
+    e, c = model.estimator, model.coefficients
+    leaves, tree = jax.tree_util.tree_flatten(model.state0)
+
+    def f(v, u):
+        s = jax.tree_util.tree_unflatten(tree, [v[i] for i in range(len(leaves))])
+        s = e.update(s, u[0], jnp.asarray(m1, jnp.float64), u[1], c)
+        return jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree_util.tree_leaves(s)])
+
+    def h(v):
+        s = jax.tree_util.tree_unflatten(tree, [v[i] for i in range(len(leaves))])
+        return jnp.asarray(e.friction_estimate(s), jnp.float64)
+
+    return f, h, tree
+
+
+def steady_state(loop, kind: str, m1: float | None = None, max_samples: int = 1_000_000):
+    """The estimator's state after it ran on ``y = M2 = 0`` with constant ``M1`` until no leaf
+    changes (the Kalman filter's steady-state covariance; estimates 0).
+
+    Args:
+        loop: a float64 loop.
+        kind: the estimator.
+        m1: the constant ``M1`` (default :func:`channel_m1`).
+        max_samples: give up after this many samples.
+
+    Returns:
+        The state (the estimator's own pytree, float64).
+
+    Raises:
+        NonlinearEstimator: no fixed point within ``max_samples``.
+    """
+    model = EstimatorModel.from_loop(loop, kind)
+    m1 = channel_m1(loop) if m1 is None else m1
+    f, _, tree = _flat_update(model, m1)
+    v0 = jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree_util.tree_leaves(model.state0)])
+    u0 = jnp.zeros(2, jnp.float64)
+
+    def cond(carry):
+        k, v, previous = carry
+        return (k < max_samples) & ((k < 2) | jnp.any(v != previous))
+
+    def body(carry):
+        k, v, _ = carry
+        return k + 1, f(v, u0), v
+
+    k, v, _ = jax.jit(lambda v: jax.lax.while_loop(cond, body, (0, f(v, u0), v)))(v0)
+    if int(k) >= max_samples:
+        raise NonlinearEstimator(
+            f"estimator {kind!r}: its state has no fixed point within {max_samples} samples"
+        )
+    return jax.tree_util.tree_unflatten(tree, list(np.asarray(v)))
+
+
+def statespace(loop, kind: str, m1: float | None = None, rtol: float = 1e-9):
+    """A linear estimator as a discrete python-control system.
+
+    ``x_{k+1} = A x_k + B [y_k, M2_k]``, ``F_hat_k = C x_k`` (``D = 0``: the estimate used at
+    sample ``k`` is read before ``k``'s update), ``dt = T``; the state is the estimator's own
+    leaves except those held at their steady values (:func:`steady_state`). From the first
+    sample on (``started = 1``) with ``M1 = m1`` this is the estimator exactly; a Kalman
+    filter also needs its covariance converged.
+
+    Args:
+        loop: a float64 loop (x64 enabled).
+        kind: ``eso``, ``dob``, ``kalman`` or a user's linear estimator.
+        m1: the constant ``M1`` (default :func:`channel_m1`, the nominal model's at its
+            equilibrium).
+        rtol: linearity tolerance, relative to the largest entry.
+
+    Returns:
+        :class:`control.StateSpace` with inputs ``y``, ``M2``, output ``F_hat``, named states.
+
+    Raises:
+        NonlinearEstimator: the update is not linear in its state and ``(y, M2)``.
+    """
+    import control
+
+    model = EstimatorModel.from_loop(loop, kind)
+    m1 = channel_m1(loop) if m1 is None else m1
+    f, h, tree = _flat_update(model, m1)
+    steady = steady_state(loop, kind, m1)
+    v_star = jnp.stack([jnp.asarray(x, jnp.float64) for x in jax.tree_util.tree_leaves(steady)])
+    u0 = jnp.zeros(2, jnp.float64)
+    jac = jax.jit(lambda v, u: (jax.jacfwd(f, 0)(v, u), jax.jacfwd(f, 1)(v, u)))
+    a, b = (np.asarray(m) for m in jac(v_star, u0))
+    n = a.shape[0]
+    # Frozen: leaves that read neither the signals nor a leaf that does.
+    frozen = {i for i in range(n) if not np.any(b[i])}
+    changed = True
+    while changed:
+        changed = False
+        for i in sorted(frozen):
+            if any(a[i, j] != 0 for j in range(n) if j not in frozen):
+                frozen.discard(i)
+                changed = True
+    dynamic = [i for i in range(n) if i not in frozen]
+    names = _leaf_names(model.state0, set(), "state")
+
+    def reduced(x, u):
+        v = v_star.at[jnp.asarray(dynamic)].set(x)
+        return f(v, u)
+
+    def out(x):
+        return h(v_star.at[jnp.asarray(dynamic)].set(x))
+
+    a_d, b_d = a[np.ix_(dynamic, dynamic)], b[dynamic]
+    c_d = np.asarray(jax.grad(out)(v_star[jnp.asarray(dynamic)]))[None, :]
+    rng = np.random.default_rng(0)
+    scale = max(np.max(np.abs(a_d)), np.max(np.abs(b_d)), 1.0)
+    for _ in range(2):
+        x = jnp.asarray(rng.normal(size=len(dynamic)))
+        u = jnp.asarray(rng.normal(size=2))
+        full = np.asarray(jax.jit(reduced)(x, u))
+        expected = a_d @ np.asarray(x) + b_d @ np.asarray(u)
+        off = np.max(np.abs(full[dynamic] - expected)) / (scale * (1 + np.max(np.abs(full))))
+        drift = np.max(np.abs(full[sorted(frozen)] - np.asarray(v_star)[sorted(frozen)]), initial=0)
+        value = float(out(x))
+        if (
+            off > rtol
+            or drift > rtol * (1 + np.max(np.abs(np.asarray(v_star))))
+            or abs(value - float((c_d @ np.asarray(x))[0])) > rtol * (1 + abs(value))
+        ):
+            raise NonlinearEstimator(
+                f"estimator {kind!r}: its update is not linear in its state and (y, M2) "
+                f"(a linear map misses by {off:.2g} relative at a random point)"
+            )
+    del tree
+    return control.ss(
+        a_d,
+        b_d,
+        c_d,
+        np.zeros((1, 2)),
+        float(loop.params.sample_time),
+        inputs=["y", "M2"],
+        outputs=["F_hat"],
+        states=[names[i] for i in dynamic],
+        name=kind,
+    )
+
+
+def _linearisation(loop):
+    from .. import lqr
+
+    plant = loop.config.plant
+    nominal = tuple(float(v) for v in loop.params.nominal)
+    a, b = lqr.linearize(plant, nominal)
+    k = np.asarray(loop.params.gain, np.float64).reshape(1, plant.n_states)
+    return plant, np.array(a), np.array(b), k
+
+
+def closed_loop(loop):
+    """The linearised frictionless loop under its state feedback, continuous time.
+
+    ``dx/dt = (A - B K) x + B w``, output the state: ``A``, ``B`` the nominal model's
+    linearisation at its equilibrium (:func:`jaxftc.lqr.linearize`), ``K`` the loop's gain,
+    ``w`` a force added at the plant input (friction, or its compensation error), N. Its poles
+    are the LQR design's closed-loop eigenvalues.
+
+    Returns:
+        :class:`control.StateSpace` with input ``w`` and the plant's states as outputs.
+    """
+    import control
+
+    plant, a, b, k = _linearisation(loop)
+    n = plant.n_states
+    names = list(plant.state_names)
+    return control.ss(
+        a - b @ k,
+        b,
+        np.eye(n),
+        np.zeros((n, 1)),
+        inputs=["w"],
+        outputs=names,
+        states=names,
+        name="closed_loop",
+    )
+
+
+def loop_gain(loop):
+    """The linearised loop broken at the plant input: ``L(s) = K (sI - A)^-1 B``, continuous
+    time, for margins (``control.stability_margins``) and Bode plots; the loop is
+    ``u = -L u``."""
+    import control
+
+    plant, a, b, k = _linearisation(loop)
+    names = list(plant.state_names)
+    return control.ss(
+        a, b, k, np.zeros((1, 1)), inputs=["u"], outputs=["Kx"], states=names, name="loop_gain"
+    )
+
+
+def _arrays(sys) -> dict:
+    return {
+        "A": np.asarray(sys.A),
+        "B": np.asarray(sys.B),
+        "C": np.asarray(sys.C),
+        "D": np.asarray(sys.D),
+        "dt": np.float64(0.0 if sys.dt in (None, True) else sys.dt),
+        "inputs": np.asarray(sys.input_labels),
+        "outputs": np.asarray(sys.output_labels),
+        "states": np.asarray(sys.state_labels),
+    }
+
+
+def write_control(loop, kind: str, out) -> list[Path]:
+    """Write :func:`statespace` of ``kind`` as ``<kind>.npz``, and :func:`closed_loop` and
+    :func:`loop_gain` as ``closed_loop.npz`` and ``loop_gain.npz``, into directory ``out``:
+    arrays ``A``, ``B``, ``C``, ``D``, ``dt`` (s; 0 for continuous time) and the names
+    ``inputs``, ``outputs``, ``states`` (string arrays; ``numpy.load`` needs no pickle).
+
+    Returns:
+        The paths written.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, sys in (
+        (kind, statespace(loop, kind)),
+        ("closed_loop", closed_loop(loop)),
+        ("loop_gain", loop_gain(loop)),
+    ):
+        path = out / f"{name}.npz"
+        np.savez(path, **_arrays(sys))
+        paths.append(path)
+    return paths
