@@ -111,8 +111,23 @@ def statespace(loop, kind: str, m1: float | None = None, rtol: float = 1e-9):
         :class:`control.StateSpace` with inputs ``y``, ``M2``, output ``F_hat``, named states.
 
     Raises:
-        NonlinearEstimator: the update is not linear in its state and ``(y, M2)``.
+        NonlinearEstimator: a shipped estimator other than :data:`LINEAR`, or an update that
+            is not linear in its state and ``(y, M2)`` (checked at random points). The NLGA
+            filter is refused although at a converged covariance and constant ``M1`` its
+            update is linear too: its covariance, unlike the Kalman filter's, is meant to
+            follow the excitation.
     """
+    from .. import estimators
+
+    if kind in estimators.SHIPPED and kind not in LINEAR:
+        raise NonlinearEstimator(
+            f"estimator {kind!r}: not linear in (y, M2); the linear ones are {', '.join(LINEAR)}"
+        )
+    return _statespace(loop, kind, m1, rtol)
+
+
+def _statespace(loop, kind: str, m1: float | None, rtol: float = 1e-9):
+    """:func:`statespace` by the numerical check alone (any estimator)."""
     import control
 
     model = EstimatorModel.from_loop(loop, kind)
