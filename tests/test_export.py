@@ -165,7 +165,7 @@ def test_the_generated_estimator_needs_only_math_h_and_no_state_outside(loop):
         files = export.estimator_files(export.EstimatorModel.from_loop(loop, kind)).files
         source, header = files[f"jaxftc_{kind}.c"], files[f"jaxftc_{kind}.h"]
         includes = re.findall(r"#include\s+(\S+)", source + header)
-        assert includes == [f'"jaxftc_{kind}.h"', "<math.h>"], includes
+        assert set(includes) == {f'"jaxftc_{kind}.h"', "<math.h>"}, includes
         for word in ("malloc", "static", "extern"):
             assert word not in source, (kind, word)
         for function in ("init", "estimate", "update"):
@@ -369,3 +369,21 @@ def test_export_command_writes_c_and_control(tmp_path, capsys):
     np.testing.assert_array_equal(data["A"], export.statespace(loop, "eso").A)
     closed = np.load(out / "closed_loop.npz")
     assert float(closed["dt"]) == 0.0 and closed["A"].shape == (4, 4)
+
+
+def test_compensated_loop_separates_on_a_linear_plant():
+    """On the linear axis (linear plant and channel) the sampled compensated loop's poles are
+    the sampled LQR loop's and the estimator's own (separation), which python-control computes
+    independently of the interconnection."""
+    import control
+
+    loop = jaxftc.build(default("linear_axis"), jnp.float64)
+    base = control.feedback(control.sample_system(export.loop_gain(loop), 1e-3), 1)
+    for kind in export.LINEAR:
+        closed = control.feedback(export.compensated_loop_gain(loop, kind), 1)
+        want = np.concatenate([base.poles(), export.statespace(loop, kind).poles()])
+        got = closed.poles()
+        assert len(got) == len(want)
+        for p in want:  # each expected pole has a match (double poles split by rounding)
+            assert np.min(np.abs(got - p)) <= 1e-6, (kind, p, got)
+        assert np.max(np.abs(got)) < 1

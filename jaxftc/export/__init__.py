@@ -8,7 +8,9 @@
 - :func:`statespace`: a linear estimator (``eso``, ``dob``, the steady-state ``kalman`` for a
   constant ``M1``) as a discrete :class:`control.StateSpace` (inputs ``y``, ``M2``; output
   ``F_hat``; ``dt`` the sample time); :func:`closed_loop`, the linearised frictionless loop
-  under its LQR feedback; :func:`loop_gain`, that loop broken at the plant input (margins);
+  under its LQR feedback; :func:`loop_gain`, that loop broken at the plant input, and
+  :func:`compensated_loop_gain`, the sampled loop with a linear estimator compensating
+  (margins);
   :func:`write_control`, both as NPZ.
 
 The C is not a second implementation: every function is the estimator's own JAX code, traced
@@ -40,6 +42,7 @@ from .jaxpr_c import UnsupportedPrimitive as UnsupportedPrimitive
 from .linear import LINEAR as LINEAR
 from .linear import NonlinearEstimator as NonlinearEstimator
 from .linear import closed_loop as closed_loop
+from .linear import compensated_loop_gain as compensated_loop_gain
 from .linear import loop_gain as loop_gain
 from .linear import statespace as statespace
 from .linear import steady_state as steady_state

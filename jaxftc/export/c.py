@@ -222,6 +222,8 @@ def estimator_files(model: EstimatorModel, dtype: str = "float64") -> CEstimator
         f"#ifndef {prefix.upper()}_H",
         f"#define {prefix.upper()}_H",
         "",
+        "#include <math.h> /* HUGE_VAL, NAN in the parameters */",
+        "",
         "typedef struct {",
     ]
     for n in state_names:
@@ -400,6 +402,8 @@ def channel_files(plant, nominal, dtype: str = "float64") -> dict[str, str]:
         "   jaxftc's NLGA design. Do not edit: regenerate. Only <math.h>. */",
         f"#ifndef {prefix.upper()}_CHANNEL_H",
         f"#define {prefix.upper()}_CHANNEL_H",
+        "",
+        "#include <math.h> /* HUGE_VAL, NAN in the parameters */",
         "",
         "typedef struct {",
         *(

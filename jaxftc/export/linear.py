@@ -278,3 +278,69 @@ def write_control(loop, kind: str, out) -> list[Path]:
         np.savez(path, **_arrays(sys))
         paths.append(path)
     return paths
+
+
+def _channel_linearisation(loop):
+    """``(Cy, M2x, M2u)``: the nominal channel's ``y`` and ``M2`` linearised at the
+    equilibrium, ``y ~ Cy x``, ``M2 ~ M2x x + M2u u`` (float64; ``M2`` is 0 there)."""
+    plant = loop.config.plant
+    out = plant_output(plant)
+    nominal = _float64(loop.params.nominal)
+    x0, u0 = plant.equilibrium(nominal)
+    x0 = jnp.asarray(np.asarray(x0, np.float64))
+    u0 = jnp.asarray(np.float64(u0))
+    n = plant.n_states
+
+    def y(x):
+        return out.output(tuple(x[j] for j in range(n)), nominal)
+
+    def m2(x, u):
+        return out.m2(tuple(x[j] for j in range(n)), u, nominal)
+
+    cy = np.asarray(jax.grad(y)(x0))[None, :]
+    m2x = np.asarray(jax.grad(m2, 0)(x0, u0))[None, :]
+    m2u = float(jax.grad(m2, 1)(x0, u0))
+    return cy, m2x, m2u
+
+
+def compensated_loop_gain(loop, kind: str):
+    """The sampled loop with estimator ``kind`` compensating, broken at the plant input, for
+    its margins (``control.stability_margins``).
+
+    The frictionless nominal plant linearised at its equilibrium and sampled with a
+    zero-order hold at ``T`` (``control.sample_system``), the channel ``y``, ``M2`` linearised
+    there, and :func:`statespace` of the estimator: with ``v`` the input applied over the
+    sample (to the plant and in ``M2``), the output is ``K x_k - F_hat_k``, so that closing
+    ``v = -output`` is the loop ``u_k = -K x_k + F_hat_k``. Compare with
+    ``control.sample_system(loop_gain(loop), T)``, the loop without compensation.
+
+    Returns:
+        Discrete :class:`control.StateSpace` (``dt = T``), input ``u``, output ``L``; states
+        the plant's and the estimator's.
+    """
+    import control
+
+    plant, a, b, k = _linearisation(loop)
+    sample_time = float(loop.params.sample_time)
+    sampled = control.sample_system(control.ss(a, b, np.eye(a.shape[0]), 0), sample_time, "zoh")
+    ad, bd = np.asarray(sampled.A), np.asarray(sampled.B)
+    est = statespace(loop, kind)
+    ae, be, ce = np.asarray(est.A), np.asarray(est.B), np.asarray(est.C)
+    cy, m2x, m2u = _channel_linearisation(loop)
+    be_y, be_m2 = be[:, :1], be[:, 1:]
+    n, m = ad.shape[0], ae.shape[0]
+    big_a = np.block([[ad, np.zeros((n, m))], [be_y @ cy + be_m2 @ m2x, ae]])
+    big_b = np.vstack([bd, be_m2 * m2u])
+    big_c = np.hstack([k, -ce])
+    names = [*plant.state_names, *(f"{kind}.{s}" for s in est.state_labels)]
+    return control.ss(
+        big_a,
+        big_b,
+        big_c,
+        np.zeros((1, 1)),
+        sample_time,
+        inputs=["u"],
+        outputs=["L"],
+        states=names,
+        name=f"loop_gain_{kind}",
+    )
