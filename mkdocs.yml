@@ -56,6 +56,7 @@ nav:
   - Monte Carlo: montecarlo.md
   - Tuning and co-design: tuning.md
   - Which estimator? (compare): compare.md
+  - Export to the controller: export.md
   - Performance: performance.md
   - Errors and exit codes: errors.md
   - Command line: cli.md
@@ -71,6 +72,7 @@ nav:
       - jaxftc.rollout: api/rollout.md
       - jaxftc.names: api/names.md
       - jaxftc.streams: api/streams.md
+      - jaxftc.export: api/export.md
       - jaxftc.noise: api/noise.md
       - jaxftc.metrics: api/metrics.md
       - montecarlo: api/montecarlo.md

@@ -380,10 +380,25 @@ def test_compensated_loop_separates_on_a_linear_plant():
     loop = jaxftc.build(default("linear_axis"), jnp.float64)
     base = control.feedback(control.sample_system(export.loop_gain(loop), 1e-3), 1)
     for kind in export.LINEAR:
-        closed = control.feedback(export.compensated_loop_gain(loop, kind), 1)
+        closed = control.feedback(export.compensated_loop_gain(loop, kind, "nominal"), 1)
         want = np.concatenate([base.poles(), export.statespace(loop, kind).poles()])
         got = closed.poles()
         assert len(got) == len(want)
         for p in want:  # each expected pole has a match (double poles split by rounding)
             assert np.min(np.abs(got - p)) <= 1e-6, (kind, p, got)
         assert np.max(np.abs(got)) < 1
+
+
+def test_margins_of_the_lqr_loop_and_of_the_compensated_nominal_loop(loop):
+    """The LQR return difference |1 + L(jw)| >= 1 (so a phase margin >= 60 deg), read off the
+    frequency response; on the nominal model a channel estimator sees no fault and leaves the
+    sampled loop's margins as they were (to the sampling's O(T))."""
+    import control
+
+    lqr_margins = export.margins(export.loop_gain(loop))
+    assert lqr_margins.stability_margin >= 1 - 1e-6 and lqr_margins.phase_margin >= 60
+    sampled = export.margins(control.sample_system(export.loop_gain(loop), 1e-3))
+    for kind in export.LINEAR:
+        m = export.margins(export.compensated_loop_gain(loop, kind, "nominal"))
+        assert abs(m.phase_margin - sampled.phase_margin) < 0.5, (kind, m, sampled)
+        assert abs(m.stability_margin - sampled.stability_margin) < 0.01, (kind, m, sampled)

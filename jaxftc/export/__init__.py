@@ -10,7 +10,7 @@
   ``F_hat``; ``dt`` the sample time); :func:`closed_loop`, the linearised frictionless loop
   under its LQR feedback; :func:`loop_gain`, that loop broken at the plant input, and
   :func:`compensated_loop_gain`, the sampled loop with a linear estimator compensating
-  (margins);
+  (margins: :func:`margins`);
   :func:`write_control`, both as NPZ.
 
 The C is not a second implementation: every function is the estimator's own JAX code, traced
@@ -40,10 +40,12 @@ from .c import golden as golden
 from .c import test_program as test_program
 from .jaxpr_c import UnsupportedPrimitive as UnsupportedPrimitive
 from .linear import LINEAR as LINEAR
+from .linear import Margins as Margins
 from .linear import NonlinearEstimator as NonlinearEstimator
 from .linear import closed_loop as closed_loop
 from .linear import compensated_loop_gain as compensated_loop_gain
 from .linear import loop_gain as loop_gain
+from .linear import margins as margins
 from .linear import statespace as statespace
 from .linear import steady_state as steady_state
 from .linear import write_control as write_control

@@ -9,7 +9,9 @@ the held ``M1``, the Kalman filter's covariance) sit at their steady values. Its
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -193,12 +195,12 @@ def _statespace(loop, kind: str, m1: float | None, rtol: float = 1e-9):
     )
 
 
-def _linearisation(loop):
+def _linearisation(loop, model: str = "nominal"):
     from .. import lqr
 
     plant = loop.config.plant
-    nominal = tuple(float(v) for v in loop.params.nominal)
-    a, b = lqr.linearize(plant, nominal)
+    params = loop.params.nominal if model == "nominal" else loop.params.plant
+    a, b = lqr.linearize(plant, tuple(float(v) for v in params))
     k = np.asarray(loop.params.gain, np.float64).reshape(1, plant.n_states)
     return plant, np.array(a), np.array(b), k
 
@@ -303,16 +305,29 @@ def _channel_linearisation(loop):
     return cy, m2x, m2u
 
 
-def compensated_loop_gain(loop, kind: str):
+def compensated_loop_gain(loop, kind: str, plant: str = "plant"):
     """The sampled loop with estimator ``kind`` compensating, broken at the plant input, for
     its margins (``control.stability_margins``).
 
-    The frictionless nominal plant linearised at its equilibrium and sampled with a
-    zero-order hold at ``T`` (``control.sample_system``), the channel ``y``, ``M2`` linearised
-    there, and :func:`statespace` of the estimator: with ``v`` the input applied over the
-    sample (to the plant and in ``M2``), the output is ``K x_k - F_hat_k``, so that closing
-    ``v = -output`` is the loop ``u_k = -K x_k + F_hat_k``. Compare with
-    ``control.sample_system(loop_gain(loop), T)``, the loop without compensation.
+    The frictionless plant linearised at the nominal model's equilibrium and sampled with a
+    zero-order hold at ``T`` (``control.sample_system``), the channel ``y``, ``M2`` of the
+    nominal model linearised there (what the controller computes), and :func:`statespace` of
+    the estimator: with ``v`` the input applied over the sample (to the plant and in ``M2``),
+    the output is ``K x_k - F_hat_k``, so that closing ``v = -output`` is the loop
+    ``u_k = -K x_k + F_hat_k``. Compare with ``control.sample_system(loop_gain(loop), T)``,
+    the loop without compensation.
+
+    On the nominal model (``plant="nominal"``) a channel estimator is invisible to the loop:
+    ``y`` and ``M2`` move together as the model says, so it sees no fault and adds nothing,
+    and the margins are the uncompensated loop's (to the sampling's ``O(T)``). What it changes
+    is the loop with the model's error, which it estimates as friction and compensates: the
+    default, the scenario's ``[plant]`` parameters where they differ from ``[nominal]``.
+
+    Args:
+        loop: a float64 loop.
+        kind: a linear estimator (:data:`LINEAR`).
+        plant: ``"plant"``: the plant is the scenario's simulated plant (``[plant]``);
+            ``"nominal"``: the nominal model.
 
     Returns:
         Discrete :class:`control.StateSpace` (``dt = T``), input ``u``, output ``L``; states
@@ -320,7 +335,10 @@ def compensated_loop_gain(loop, kind: str):
     """
     import control
 
-    plant, a, b, k = _linearisation(loop)
+    if plant not in ("plant", "nominal"):
+        raise ValueError(f"plant {plant!r}: 'plant' or 'nominal'")
+    model, a, b, _ = _linearisation(loop, plant)
+    k = _linearisation(loop)[3]
     sample_time = float(loop.params.sample_time)
     sampled = control.sample_system(control.ss(a, b, np.eye(a.shape[0]), 0), sample_time, "zoh")
     ad, bd = np.asarray(sampled.A), np.asarray(sampled.B)
@@ -332,7 +350,7 @@ def compensated_loop_gain(loop, kind: str):
     big_a = np.block([[ad, np.zeros((n, m))], [be_y @ cy + be_m2 @ m2x, ae]])
     big_b = np.vstack([bd, be_m2 * m2u])
     big_c = np.hstack([k, -ce])
-    names = [*plant.state_names, *(f"{kind}.{s}" for s in est.state_labels)]
+    names = [*model.state_names, *(f"{kind}.{s}" for s in est.state_labels)]
     return control.ss(
         big_a,
         big_b,
@@ -344,3 +362,43 @@ def compensated_loop_gain(loop, kind: str):
         states=names,
         name=f"loop_gain_{kind}",
     )
+
+
+class Margins(NamedTuple):
+    """Margins of a loop gain ``L`` (the loop closed as ``u = -L u``)."""
+
+    phase_margin: float  # deg, the smallest over the gain crossovers (inf: none)
+    crossover: float  # rad/s, the gain crossover of that phase margin (nan: none)
+    stability_margin: float  # min |1 + L|: the distance of the Nyquist curve from -1
+    at: float  # rad/s, where that minimum is
+
+
+def margins(loop_gain, low: float = 1e-2, high: float | None = None, points: int = 20_000):
+    """Phase and stability margins of a single-input loop gain from its frequency response on a
+    dense logarithmic grid (python-control's own ``stability_margins`` solves polynomials,
+    which the near-cancelling poles and zeros of an estimator in the loop throw off).
+
+    Args:
+        loop_gain: a :class:`control.StateSpace` or transfer function, continuous or discrete.
+        low, high: rad/s, the grid (``high`` default: the Nyquist frequency ``pi / dt`` for a
+            discrete system, else ``1e4``).
+        points: grid points.
+
+    Returns:
+        :class:`Margins`.
+    """
+    discrete = bool(loop_gain.dt) and loop_gain.dt is not True
+    if high is None:
+        high = math.pi / loop_gain.dt if discrete else 1e4
+    w = np.logspace(math.log10(low), math.log10(high), points)
+    s = np.exp(1j * w * loop_gain.dt) if discrete else 1j * w
+    h = np.asarray(loop_gain(s)).reshape(-1)
+    distance = np.abs(1 + h)
+    i = int(np.argmin(distance))
+    crossings = np.nonzero(np.diff(np.sign(np.abs(h) - 1)))[0]
+    if len(crossings) == 0:
+        return Margins(math.inf, math.nan, float(distance[i]), float(w[i]))
+    phases = [(180 + math.degrees(np.angle(h[j]))) % 360 for j in crossings]
+    phases = [p - 360 if p > 180 else p for p in phases]
+    j = int(np.argmin(np.abs(phases)))
+    return Margins(float(phases[j]), float(w[crossings[j]]), float(distance[i]), float(w[i]))
