@@ -329,7 +329,8 @@ def test_an_estimator_the_plant_cannot_use_is_refused(tmp_path, capsys):
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
-    assert "'eso' divides by M1, which changes sign on plant 'test_crank'" in err[0]
+    assert err[0].startswith("jaxftc: error: --estimator 'eso' divides by M1, which changes sign")
+    assert "on plant 'test_crank'" in err[0]
 
 
 def test_export_command_writes_c_and_control(tmp_path, capsys):
@@ -397,8 +398,8 @@ def test_margins_of_the_lqr_loop_and_of_the_compensated_nominal_loop(loop):
 
     lqr_margins = export.margins(export.loop_gain(loop))
     assert lqr_margins.stability_margin >= 1 - 1e-6 and lqr_margins.phase_margin >= 60
-    sampled = export.margins(control.sample_system(export.loop_gain(loop), 1e-3))
+    sampled = export.margins(control.sample_system(export.loop_gain(loop), 1e-3), points=4000)
     for kind in export.LINEAR:
-        m = export.margins(export.compensated_loop_gain(loop, kind, "nominal"))
+        m = export.margins(export.compensated_loop_gain(loop, kind, "nominal"), points=4000)
         assert abs(m.phase_margin - sampled.phase_margin) < 0.5, (kind, m, sampled)
         assert abs(m.stability_margin - sampled.stability_margin) < 0.01, (kind, m, sampled)

@@ -256,10 +256,9 @@ def _cmd_export(args) -> int:
         )
     else:
         export.write_control(loop, kind, out)
-        system = export.statespace(loop, kind)
         print(
-            f"{kind} for {plant.name}: discrete state space, {system.nstates} states, "
-            f"dt = {system.dt:g} s (inputs y, M2; output F_hat); the linearised loop -> {out}",
+            f"{kind} for {plant.name}: discrete state space (inputs y, M2; output F_hat; "
+            f"dt = {float(loop.params.sample_time):g} s) and the linearised loop -> {out}",
             file=sys.stderr,
         )
     return 0

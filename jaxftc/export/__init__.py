@@ -91,7 +91,7 @@ def check(loop, kind: str, format: str = "c") -> None:
     try:
         estimators.check_channel(kind, loop.config.plant, loop.params.nominal)
     except DesignError as err:
-        raise ExportError(str(err)) from None
+        raise ExportError(f"estimator {str(err).removeprefix('compensator.kind = ')}") from None
 
 
 def exportable(format: str = "c") -> tuple[str, ...]:

@@ -286,20 +286,17 @@ def estimator_files(model: EstimatorModel, dtype: str = "float64") -> CEstimator
         "",
     ]
     src += [init_signature, "{"]
-    src += _assign_state(init_prog, init_out, state_names, {"s", "p"}, ("p",))
+    src += _assign_state(init_prog, init_out, state_names, ("p",))
     src += ["}", "", est_signature, "{"]
     src += _assign_state(
         est_prog,
         est_out[1:],
         state_names,
-        {"s", "p", *used_measured},
         ("p", *used_measured),
         result=est_out[0],
     )
     src += ["}", "", upd_signature, "{"]
-    src += _assign_state(
-        upd_prog, upd_out, state_names, {"s", "p", "y", "m1", "m2"}, ("p", "y", "m1", "m2")
-    )
+    src += _assign_state(upd_prog, upd_out, state_names, ("p", "y", "m1", "m2"))
     src += ["}", ""]
     reads = tuple(measured.index(n) for n in used_measured)
     return CEstimator({f"{prefix}.h": header, f"{prefix}.c": "\n".join(src)}, reads)
@@ -323,7 +320,7 @@ def _live(program: Program, outputs) -> set[str]:
     return live
 
 
-def _assign_state(program, outputs, state_names, params, voidable, result=None) -> list[str]:
+def _assign_state(program, outputs, state_names, voidable, result=None) -> list[str]:
     """A function body: the locals, then the state's new fields (those that change), then
     ``return result``; ``(void)`` for each of ``voidable`` that nothing reads (C compilers warn
     of unused parameters)."""
@@ -349,7 +346,6 @@ def _assign_state(program, outputs, state_names, params, voidable, result=None) 
     lines += body + temps + writes
     if result is not None:
         lines.append(f"    return {result.text};")
-    del params
     return lines
 
 
