@@ -403,3 +403,26 @@ def test_margins_of_the_lqr_loop_and_of_the_compensated_nominal_loop(loop):
         m = export.margins(export.compensated_loop_gain(loop, kind, "nominal"), points=4000)
         assert abs(m.phase_margin - sampled.phase_margin) < 0.5, (kind, m, sampled)
         assert abs(m.stability_margin - sampled.stability_margin) < 0.01, (kind, m, sampled)
+
+
+def test_the_steady_kalman_system_is_the_riccati_filter(loop):
+    """The Kalman filter's exported system is the textbook steady-state predictor built from
+    SciPy's discrete Riccati solution for its model ([[1, T M1], [0, 1]], z = y, process noise
+    diag(q_y T, q_f T), measurement noise r): A = F (I - K H), B = [F K, (T, 0)]."""
+    import scipy.linalg
+
+    sys = export.statespace(loop, "kalman")
+    assert list(sys.state_labels) == ["output_estimate", "fault_estimate"]
+    p = loop.params.estimators["kalman"]
+    t, m1 = 1e-3, export.linear.channel_m1(loop)
+    f = np.array([[1.0, t * m1], [0.0, 1.0]])
+    h = np.array([[1.0, 0.0]])
+    q = np.diag([float(p.output_intensity) * t, float(p.friction_intensity) * t])
+    r = np.array([[float(p.output_noise)]])
+    prior = scipy.linalg.solve_discrete_are(f.T, h.T, q, r)
+    gain = prior @ h.T / (h @ prior @ h.T + r)
+    a = f @ (np.eye(2) - gain @ h)
+    b = np.hstack([f @ gain, [[t], [0.0]]])
+    np.testing.assert_allclose(sys.A, a, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sys.B, b, rtol=1e-7, atol=1e-12)
+    np.testing.assert_array_equal(sys.C, [[0.0, -1.0]])

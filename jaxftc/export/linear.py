@@ -79,7 +79,9 @@ def steady_state(loop, kind: str, m1: float | None = None, max_samples: int = 1_
 
     def cond(carry):
         k, v, previous = carry
-        return (k < max_samples) & ((k < 2) | jnp.any(v != previous))
+        # Converged: no leaf moves by more than a few ulp (the last digit may cycle).
+        moving = jnp.abs(v - previous) > 4 * jnp.finfo(v.dtype).eps * jnp.abs(v)
+        return (k < max_samples) & ((k < 2) | jnp.any(moving))
 
     def body(carry):
         k, v, _ = carry
