@@ -21,6 +21,7 @@ _SUBMODULES = (
     "compensators",
     "distribution",
     "estimators",
+    "export",
     "friction",
     "lqr",
     "names",
