@@ -1,4 +1,4 @@
-"""Robustness Monte Carlo of the friction compensators (issue 3), on jaxftc's public API.
+"""Robustness Monte Carlo of the friction compensators, on jaxftc's public API.
 
 ``jaxftc montecarlo`` / ``python -m montecarlo`` (:mod:`montecarlo.cli`). In Python::
 

@@ -1,4 +1,4 @@
-"""The paper's claims under the documented defaults (issue 2's Must show), on seed 0.
+"""The paper's claims under the documented defaults, on seed 0.
 
 Nothing here is tuned: the defaults are the paper's and docs/model.md's. If a claim stopped holding,
 the test fails and the change that broke it needs explaining, not the test."""

@@ -1,4 +1,4 @@
-"""Tuning (issue 4): parameter mapping, settings, objective, gradient, optimiser, grid.
+"""Tuning: parameter mapping, settings, objective, gradient, optimiser, grid.
 
 References: ``jaxftc.build`` of the overridden scenario (the mapping), trajectories of
 ``jaxftc.rollout`` reduced in NumPy (the objective), central finite differences in float64 (the

@@ -1,5 +1,5 @@
 """Gradient-based tuning of the NLGA filter gains (and other scenario floats) through the whole
-closed loop, robust over the Monte Carlo scenario distribution (issue 4).
+closed loop, robust over the Monte Carlo scenario distribution.
 
 ``jaxftc tune`` (or ``python -m tuning``) runs :func:`tune`: Adam in log space with bounds on
 the expected friction-estimate MSE of a fixed batch of runs (common random numbers), with a
