@@ -117,3 +117,26 @@ def test_monte_carlo_tuning_and_comparison_run_on_it(registered, scenario, tmp_p
     result = tuning.tune(run_scenario, config, dist, out=tmp_path / "tune", log=None)
     assert set(result["tuned"]) == {f"{registered}.bandwidth"}
     assert f"{registered}.bandwidth" in (tmp_path / "tune" / "tuned.toml").read_text()
+
+
+def test_compare_ranks_it_beside_the_shipped_ones(registered, scenario, tmp_path):
+    from tuning import compare
+
+    cfg = compare.from_table(
+        {"estimators": ["nlga", registered], "tune_steps": 2, "batch": 2, "runs": 4},
+        ["linear_axis"],
+    )
+    assert registered in compare.CompareConfig(("linear_axis",)).estimators  # the default list
+    board = compare.compare(
+        cfg,
+        {"linear_axis": scenario},
+        {"linear_axis": {"duration": 4.0}},
+        tmp_path / "compare",
+        log=None,
+        progress=False,
+    )
+    rows = board["plants"]["linear_axis"]
+    assert {"none", "oracle", "nlga", registered} <= {e["estimator"] for e in rows}
+    mine = {e["gains"]: e for e in rows if e["estimator"] == registered}
+    assert set(mine) == {"default", "tuned"} and mine["tuned"]["failed"] == 0
+    assert set(mine["tuned"]["gain_values"]) == {f"{registered}.bandwidth"}
