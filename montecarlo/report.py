@@ -51,6 +51,19 @@ class _Colors(Mapping):
 COLORS = _Colors()
 
 
+def factor_label(name: str, relative: bool) -> str:
+    """What a drawn value of distribution parameter ``name`` is relative to (the reference
+    values of :mod:`jaxftc.distribution`): the nominal model's value for ``plant.*`` and
+    ``nominal.*``, a common factor for ``friction_scale``, else the scenario's own value."""
+    if not relative:
+        return "value"
+    if name.startswith(("plant.", "nominal.")):
+        return "x nominal"
+    if name == "friction_scale":
+        return "factor"
+    return "x scenario value"
+
+
 def applied_estimate_rmse(result: ChunkResult, kinds) -> np.ndarray:
     """(n, k) RMSE of the friction estimate each compensator of ``kinds`` (the columns)
     applies (see module docstring)."""
@@ -302,8 +315,7 @@ def plots(
             ax.plot(centre, q[:, 1], "k-", lw=1.2)
             ax.fill_between(centre, q[:, 0], q[:, 2], color="k", alpha=0.15, lw=0)
             ax.axhline(0, color="k", lw=0.8)
-            rel = cfg.distribution[name].relative
-            ax.set_xlabel(f"{name} ({'x nominal' if rel else 'value'})")
+            ax.set_xlabel(f"{name} ({factor_label(name, cfg.distribution[name].relative)})")
             ax.set_ylabel(f"nlga - model tracking RMSE ({y_unit})")
         for ax in list(axes.flat)[len(names) :]:
             ax.axis("off")

@@ -499,3 +499,35 @@ def test_local_process_command_line_is_the_stored_run():
     assert again.resume == "some/dir" and again.worker == 3 and again.no_progress
     assert not again.json and again.local_processes is None and again.coordinator is None
     assert not (again.config or again.overrides or again.runs or again.out)
+
+
+def test_sensitivity_labels_say_what_a_factor_is_relative_to():
+    from montecarlo.report import factor_label
+
+    # jaxftc.distribution: plant parameters are drawn around the nominal model's value, the
+    # friction coefficients and noise levels around the scenario's own.
+    assert factor_label("plant.cart_mass", True) == "x nominal"
+    assert factor_label("nominal.cart_mass", True) == "x nominal"
+    assert factor_label("friction.coulomb", True) == "x scenario value"
+    assert factor_label("noise_std", True) == "x scenario value"
+    assert factor_label("friction_scale", True) == "factor"
+    assert factor_label("friction.coulomb", False) == "value"
+    # ... and a sampled loop holds exactly that: value = draw x its label's reference.
+    import jax
+
+    import jaxftc
+    from jaxftc.distribution import Distribution, sample
+
+    s = jaxftc.Scenario().with_overrides({"plant.cart_mass": 1.3, "friction.coulomb": 0.3})
+    loop = jaxftc.build(s)
+    dist = Distribution.from_table(
+        {
+            "plant.cart_mass": {"family": "uniform", "low": 0.5, "high": 0.6},
+            "friction.coulomb": {"family": "uniform", "low": 2.0, "high": 2.1},
+        },
+        plant=s.plant_model,
+    )
+    drawn, draws = sample(dist, loop, jax.random.key(0))
+    p, q = drawn.params, loop.params
+    assert float(p.plant.cart_mass) == float(draws["plant.cart_mass"] * q.nominal.cart_mass)
+    assert float(p.friction.coulomb) == float(draws["friction.coulomb"] * q.friction.coulomb)
