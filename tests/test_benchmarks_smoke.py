@@ -16,6 +16,10 @@ from benchmarks import baselines as bl
 from benchmarks import harness as h
 from jaxftc import adaptive_filter as af
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 
 def _scenario(n, **extra):
     over = {

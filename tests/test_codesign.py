@@ -19,6 +19,10 @@ import jaxftc
 from jaxftc.distribution import Distribution, sample
 from jaxftc.plants import Parameter, Plant, State
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 LQR_PLANTS = ("cart_pole", "two_mass")
 
 

@@ -14,6 +14,10 @@ import pytest
 from jaxftc import plants
 from jaxftc.plants import Parameter, Plant, State
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 
 class CrankParams(NamedTuple):
     inertia: jax.Array

@@ -20,6 +20,10 @@ import jaxftc
 from jaxftc import cli, export, lqr
 from jaxftc.scenario import default
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 CC = shutil.which("cc")
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
 KINDS = ("nlga", "model", "eso", "dob", "kalman", "super_twisting")

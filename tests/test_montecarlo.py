@@ -20,6 +20,10 @@ from montecarlo import cli, config, report, runner, stats, store
 from montecarlo.engine import NOISE_STREAM, Engine, envelope, run_keys
 from montecarlo.processes import Processes
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "montecarlo.duration=0.5", "--set", "montecarlo.envelope_runs=3"]
 

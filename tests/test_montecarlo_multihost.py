@@ -17,6 +17,10 @@ from jaxftc.cli import layout
 from jaxftc.cli.layout import SINGLE_KERNEL_LOOPS, WIDE_VECTORS
 from montecarlo import store
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 ARGS = [
     "-m",
     "montecarlo",

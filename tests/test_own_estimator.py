@@ -19,6 +19,10 @@ import jaxftc
 from jaxftc import estimators
 from jaxftc.estimators import Estimator, Gain
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 
 class EulerParams(NamedTuple):
     bandwidth: jax.Array  # w > 0, rad/s

@@ -19,6 +19,10 @@ import pytest
 import jaxftc
 from jaxftc.plants import Parameter, Plant, State
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

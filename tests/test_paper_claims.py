@@ -10,6 +10,10 @@ import pytest
 import jaxftc
 from jaxftc.compensators import KINDS
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 
 @pytest.mark.slow
 def test_default_scenario_reproduces_the_papers_claims():

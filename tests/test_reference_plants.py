@@ -17,6 +17,10 @@ import pytest
 import reference_plants as rp
 from scipy.integrate import solve_ivp
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 REL = 0.15
 
 # docs/model.md "Sanity check": RMSE of tracked output - r over [20, 40) s, compensation from 20 s

@@ -12,6 +12,10 @@ import jaxftc
 from jaxftc import cli
 from jaxftc.cli.commandline import EXIT_FAILED
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 
 class _Traj:
     def __init__(self, state, sample_time=0.5):

@@ -12,6 +12,10 @@ import pytest
 from jaxftc.scenario import load
 from tuning.cli import main
 
+# Whole commands, subprocesses or compiles of several programs: deselected by the quick tier
+# (pytest -m "not slow"); the full suite, and CI, run them.
+pytestmark = pytest.mark.slow
+
 # The runs take the Monte Carlo horizon (montecarlo.*); tuned.toml keeps the scenario as given.
 TINY = [
     "--set",
