@@ -17,10 +17,6 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import estimators
-from .estimators.model import ModelCompensatorParams as ModelCompensatorParams
-from .estimators.model import model_friction as model_friction
-from .estimators.model import model_velocity_decay as model_velocity_decay
-from .estimators.model import model_velocity_update as model_velocity_update
 
 KINDS = estimators.PAPER
 """The paper's compensators: none, the NLGA filter, the model-based one, the true friction."""

@@ -98,7 +98,7 @@ def _table(plant: plants.Plant, registry: tuple) -> dict[str, Name]:
         e = estimators.get(name)
         for g in e.gains:
             path = (e.params_field, g.name) if e.params_field else ("estimators", name, g.name)
-            key = e.gain_key(g.name) if g.scenario else f"{e.name}:{g.name}"
+            key = gain_key(e, g)
             add(
                 Name(
                     key,
@@ -123,6 +123,17 @@ def _table(plant: plants.Plant, registry: tuple) -> dict[str, Name]:
     add(Name("metrics.window_start", ("window_start",), follows="compensator.switch_on"))
     add(Name("metrics.window_stop", ("window_stop",), follows="simulation.duration"))
     return out
+
+
+def gain_key(estimator, gain) -> str:
+    """The table key of an estimator's gain: its scenario key, or ``estimator:gain`` for a gain
+    with no key of its own (it always follows another)."""
+    return estimator.gain_key(gain.name) if gain.scenario else f"{estimator.name}:{gain.name}"
+
+
+def _own(scenario, entry: Name):
+    """The scenario's own value of ``entry`` (``None``: unset, or no key of its own)."""
+    return None if ":" in entry.key else raw(scenario, entry.key)
 
 
 def table(plant: str | plants.Plant = "cart_pole") -> dict[str, Name]:
@@ -153,7 +164,7 @@ def value(scenario, key: str) -> float:
         KeyError: for a key that is not in the table of the scenario's plant.
     """
     entry = table(scenario.plant_model)[key]
-    own = None if ":" in entry.key else raw(scenario, key)
+    own = _own(scenario, entry)
     if own is not None:
         return float(own)
     if entry.follows is not None:
@@ -172,8 +183,7 @@ def followers(scenario, key: str, exclude=()) -> tuple[Name, ...]:
     for entry in table(scenario.plant_model).values():
         if entry.follows != key or entry.key in exclude or entry.path is None:
             continue
-        own = None if ":" in entry.key else raw(scenario, entry.key)
-        if own is None:
+        if _own(scenario, entry) is None:
             out.append(entry)
             out.extend(followers(scenario, entry.key, exclude))
     return tuple(out)

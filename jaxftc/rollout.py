@@ -40,6 +40,7 @@ from . import adaptive_filter as af
 from . import compensators, estimators, friction, lqr, names, nlga, reference, streams
 from .estimators import Sample
 from .estimators import scenario_gains as estimator_gains
+from .estimators.model import ModelCompensatorParams
 from .metrics import Metrics, accumulate, accumulator, finalize
 from .plants import Plant
 from .scenario import Scenario, ScenarioError
@@ -58,7 +59,7 @@ class LoopParams(NamedTuple):
     state_weight: Array  # LQR Q diagonal, (n,) (ClosedLoop.redesign)
     input_weight: Array  # LQR R (ClosedLoop.redesign)
     max_input: Array  # saturation of the applied u (LoopConfig.saturated)
-    model_compensator: compensators.ModelCompensatorParams
+    model_compensator: ModelCompensatorParams
     compensator: Array  # one-hot over compensators.KINDS
     switch_on: Array  # s
     reference: reference.ReferenceParams
@@ -246,12 +247,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
 
     def resolved(e) -> tuple:
         """Estimator ``e``'s Params with every gain resolved through the name table."""
-        table = names.table(model)
-        values = {}
-        for g in e.gains:
-            key = e.gain_key(g.name) if g.scenario else f"{e.name}:{g.name}"
-            values[g.name] = a(names.value(s, table[key].key))
-        return e.Params(**values)
+        return e.Params(**{g.name: a(names.value(s, names.gain_key(e, g))) for g in e.gains})
 
     params = LoopParams(
         plant=model.params(s.plant, dtype),

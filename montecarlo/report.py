@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,24 +31,7 @@ OK, DIVERGED, NONFINITE = (STATUSES.index(s) for s in ("ok", "diverged", "nonfin
 SUMMARY_METRICS = ("tracking_rmse", "friction_estimate_rmse", "max_abs_excursion", "control_effort")
 
 
-class _Colors(Mapping):
-    """Estimator name -> plot colour, from the registry (:func:`jaxftc.estimators.color`: a
-    colour for every name, registered or not)."""
-
-    def __getitem__(self, name: str) -> str:
-        return estimators.color(name)
-
-    def get(self, name, default=None):
-        return estimators.color(name)
-
-    def __iter__(self):
-        return iter(estimators.kinds())
-
-    def __len__(self) -> int:
-        return len(estimators.kinds())
-
-
-COLORS = _Colors()
+COLORS = estimators.COLORS
 
 
 def factor_label(name: str, relative: bool) -> str:

@@ -12,7 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-COLORS = {"none": "0.45", "nlga": "tab:blue", "model": "tab:red", "oracle": "tab:green"}
+from jaxftc.estimators import COLORS  # noqa: E402  (one colour per estimator, the registry's)
+
 LABELS = {
     "none": "feedback only",
     "nlga": "feedback + NLGA-AF",

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import zlib
+from collections.abc import Mapping
 
 from .base import Channel as Channel
 from .base import Estimator as Estimator
@@ -280,6 +281,27 @@ def _channel_at(model, nominal, x0):
     m1 = out.m1(tuple(x0[j] for j in range(n)), nominal)
     dy = jax.grad(lambda x: out.output(tuple(x[j] for j in range(n)), nominal))(x0)
     return m1, dy
+
+
+class _Colors(Mapping):
+    """Estimator name -> plot colour (:func:`color`: a colour for every name, registered or
+    not), over the registry as it is when read."""
+
+    def __getitem__(self, name: str) -> str:
+        return color(name)
+
+    def get(self, name, default=None):
+        return color(name)
+
+    def __iter__(self):
+        return iter(kinds())
+
+    def __len__(self) -> int:
+        return len(_REGISTRY)
+
+
+COLORS: Mapping[str, str] = _Colors()
+"""Every estimator's plot colour, read from the registry (:func:`color`)."""
 
 
 def get(name: str) -> Estimator:
