@@ -50,6 +50,18 @@ MARGIN_SETTLINGS = 5
 SETTLING_TOLERANCE = 0.01
 """A low-pass has settled when its step response stays within this fraction of its final value."""
 
+STILL_TOLERANCE = 1e-9
+"""The axis never moves when its filtered position varies by less than this fraction of it."""
+
+CONSTANT_SPEED_TOLERANCE = 1e-6
+"""The axis never accelerates when its speed varies by less than this fraction of it."""
+
+RANK_TOLERANCE = 1e-8
+"""``W`` (unit-norm columns) is rank-deficient below this ratio of singular values. The filter's
+edge transients leave exactly dependent columns (a run at constant acceleration: ``q''`` and
+``1``) dependent only to about 1e-10; a usable record is far from it (the EMPS-like runs of the
+tests: 0.3)."""
+
 
 @dataclass(frozen=True)
 class IdimResult:
@@ -124,15 +136,16 @@ def least_squares(regressors: np.ndarray, force: np.ndarray) -> LeastSquares:
         force: ``(m,)`` the measured ``f``.
 
     Returns:
-        The fit; ``std_errors`` and ``correlation`` assume white residuals of constant variance
-        ``s^2 = ||r||^2 / (m - p)``: ``cov = s^2 (W^T W)^-1``.
+        The fit (``rank``: singular values of the scaled ``W`` above :data:`RANK_TOLERANCE`
+        times the largest); ``std_errors`` and ``correlation`` assume white residuals of
+        constant variance ``s^2 = ||r||^2 / (m - p)``: ``cov = s^2 (W^T W)^-1``.
     """
     w = np.asarray(regressors, dtype=float)
     f = np.asarray(force, dtype=float)
     m, p = w.shape
     scale = np.linalg.norm(w, axis=0)
     scaled = w / scale
-    theta_scaled, _, rank, _ = np.linalg.lstsq(scaled, f, rcond=None)
+    theta_scaled, _, rank, _ = np.linalg.lstsq(scaled, f, rcond=RANK_TOLERANCE)
     values = theta_scaled / scale
     residual = f - w @ values
     dof = m - p
@@ -240,6 +253,7 @@ def idim(
         force = scipy.signal.sosfiltfilt(sos, force)
 
     velocity, acceleration, force = velocity[rows], acceleration[rows], force[rows]
+    _check_identifiable(columns, q[rows], velocity)
     regressor = {
         "mass": acceleration,
         "viscous": velocity,
@@ -247,7 +261,6 @@ def idim(
         "offset": np.ones_like(velocity),
     }
     w = np.stack([regressor[c] for c in columns], axis=1)
-    _check_identifiable(columns, w)
     fit = least_squares(w, force)
     if fit.rank < len(columns):
         raise ScenarioError(
@@ -324,23 +337,35 @@ def _check_record(record) -> tuple[np.ndarray, np.ndarray, float]:
     return position, force, float(sample_time)
 
 
-def _check_identifiable(columns: tuple[str, ...], w: np.ndarray) -> None:
-    """Refuse the records that cannot identify a column, with the reason in the domain."""
+def _check_identifiable(
+    columns: tuple[str, ...], position: np.ndarray, velocity: np.ndarray
+) -> None:
+    """Refuse the records that cannot identify a column, with the reason in the domain.
+
+    ``position`` and ``velocity`` are the filtered ``q`` and ``q'`` at the rows used. A still
+    axis, or one at constant speed, leaves rounding noise in the derivatives rather than exact
+    zeros, hence the relative tests.
+    """
     field_ = f"identify.columns = {list(columns)}"
-    reasons = {
-        "mass": "the record never accelerates: q'' is zero",
-        "viscous": "the record never moves: q' is zero",
-        "coulomb": "the record never moves: sign(q') is zero",
-    }
-    for j, c in enumerate(columns):
-        if c in reasons and not np.any(w[:, j]):
-            raise ScenarioError(f"{field_}: {reasons[c]} at every row used, drop {c!r}")
+    still = np.ptp(position) <= STILL_TOLERANCE * np.max(np.abs(position))
+    for c in ("viscous", "coulomb"):
+        if c in columns and still:
+            raise ScenarioError(
+                f"{field_}: the record never moves (the position is constant at the rows "
+                f"used), so {c!r} cannot be identified"
+            )
+    if "mass" in columns:
+        if still or np.ptp(velocity) <= CONSTANT_SPEED_TOLERANCE * np.max(np.abs(velocity)):
+            raise ScenarioError(
+                f"{field_}: the record never accelerates (q' is constant at the rows used), "
+                "so 'mass' cannot be identified"
+            )
     if "coulomb" in columns and "offset" in columns:
-        sign = w[:, columns.index("coulomb")]
+        sign = np.sign(velocity)
         if np.all(sign == sign[0]):
             raise ScenarioError(
-                f"{field_}: the record never reverses: sign(q') is constant at every row used, "
-                "so coulomb and offset cannot be told apart; drop one"
+                f"{field_}: the record never reverses (sign(q') is constant at the rows "
+                "used), so 'coulomb' and 'offset' cannot be told apart; drop one"
             )
 
 
