@@ -25,6 +25,7 @@ term most: ``q''`` amplifies the noise by the square of the cutoff), unlike an o
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -218,7 +219,7 @@ def idim(
         raise ScenarioError(f"identify.parallel = {parallel!r}: must be true or false")
     position, force, sample_time = _check_record(record)
     nyquist = 0.5 / sample_time
-    if isinstance(cutoff, bool) or not isinstance(cutoff, int | float) or not cutoff > 0:
+    if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not cutoff > 0:
         raise ScenarioError(f"identify.cutoff = {cutoff!r}: must be a number > 0 (Hz)")
     if not cutoff < nyquist:
         raise ScenarioError(
@@ -331,7 +332,7 @@ def _check_record(record) -> tuple[np.ndarray, np.ndarray, float]:
             raise ScenarioError(f"record.{name}: contains non-finite values")
     sample_time = record.sample_time
     if isinstance(sample_time, bool) or not (
-        isinstance(sample_time, int | float) and math.isfinite(sample_time) and sample_time > 0
+        isinstance(sample_time, numbers.Real) and math.isfinite(sample_time) and sample_time > 0
     ):
         raise ScenarioError(f"record.sample_time = {sample_time!r}: must be a number > 0 (s)")
     return position, force, float(sample_time)
