@@ -236,7 +236,7 @@ def save(record: Record, path) -> None:
         else:
             raise RecordError(f"{where}: save writes .csv or .npz, not {path.suffix!r}")
     except OSError as e:
-        raise RecordError(f"{where}: cannot be written ({e.strerror or e})") from None
+        raise RecordError(f"{where}: cannot be written ({_reason(e)})") from None
 
 
 # -- readers: each returns role -> raw array, the meta scalars, role -> name read ----------------
@@ -290,7 +290,7 @@ def _read_npz(path: Path, where: str, names: dict) -> tuple[dict, dict, dict]:
     try:
         archive = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as e:
-        raise RecordError(f"{where}: not an NPZ archive ({e})") from None
+        raise RecordError(f"{where}: not an NPZ archive ({_reason(e)})") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise RecordError(f"{where}: is a single .npy array, not an NPZ archive of named arrays")
     with archive:
@@ -303,7 +303,9 @@ def _read_npz(path: Path, where: str, names: dict) -> tuple[dict, dict, dict]:
             try:
                 arrays[role] = archive[name]
             except (OSError, ValueError, EOFError) as e:
-                raise RecordError(f"{where}: array {role} {name!r} cannot be read ({e})") from None
+                raise RecordError(
+                    f"{where}: array {role} {name!r} cannot be read ({_reason(e)})"
+                ) from None
         meta = {}
         for name in present:
             if name in chosen.values():
@@ -319,7 +321,6 @@ def _read_npz(path: Path, where: str, names: dict) -> tuple[dict, dict, dict]:
 
 def _read_emps(path: Path, where: str) -> tuple[dict, dict]:
     from scipy.io import loadmat  # scipy is imported only when a MATLAB file is read
-    from scipy.io.matlab import MatReadError
 
     _read_bytes(path, where, probe=True)
     try:
@@ -329,8 +330,8 @@ def _read_emps(path: Path, where: str) -> tuple[dict, dict]:
             f"{where}: is a MATLAB v7.3 (HDF5) file, which scipy.io.loadmat cannot read "
             "(save it with -v7)"
         ) from None
-    except (MatReadError, ValueError, TypeError, OSError) as e:
-        raise RecordError(f"{where}: not a MATLAB .mat file ({e})") from None
+    except Exception as e:  # loadmat fails on a non-MATLAB file in many ways (IndexError, ...)
+        raise RecordError(f"{where}: not a MATLAB .mat file ({_reason(e)})") from None
     present = sorted(k for k in data if not k.startswith("__"))
     for name in (*EMPS_COLUMNS.values(), *EMPS_SCALARS):
         if name not in data:
@@ -493,10 +494,17 @@ def _read_bytes(path: Path, where: str, probe: bool = False) -> bytes:
     except IsADirectoryError:
         raise RecordError(f"{where}: is a directory, not a file") from None
     except OSError as e:
-        raise RecordError(f"{where}: cannot be read ({e.strerror or e})") from None
+        raise RecordError(f"{where}: cannot be read ({_reason(e)})") from None
     if not data:
         raise RecordError(f"{where}: is empty (0 bytes)")
     return data
+
+
+def _reason(e: Exception) -> str:
+    """An exception's text on one line."""
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    return " ".join(f"{type(e).__name__}: {e}".split())
 
 
 def _where(source: str) -> str:
