@@ -29,14 +29,17 @@ def _run(n=40, dt=1e-3, seed=0):
 
 
 def _refused(match_all, call):
-    """``call`` raises a one-line RecordError (a ScenarioError) containing every string."""
+    """``call`` raises a one-line RecordError (a ScenarioError) whose text after the
+    ``record 'file':`` prefix contains every string (the file's name cannot match them)."""
     with pytest.raises(RecordError) as info:
         call()
     message = str(info.value)
     assert isinstance(info.value, ScenarioError)
     assert "\n" not in message, message
+    assert message.startswith("record"), message
+    body = message.split("': ", 1)[1] if message.startswith("record '") else message
     for part in match_all:
-        assert part in message, f"{part!r} not in {message!r}"
+        assert part in body, f"{part!r} not in {body!r}"
     return message
 
 
@@ -93,7 +96,7 @@ def test_optional_columns_follow_their_names(tmp_path):
     np.savez(tmp_path / "b.npz", t=t, y=y)
     assert load(tmp_path / "b.npz").input is None  # the default name, absent: not recorded
     _refused(
-        ["column", "input 'force'", "t, y"],
+        ["no array input 'force'", "arrays present: t, y"],
         lambda: load(tmp_path / "b.npz", input="force"),
     )
 
@@ -252,12 +255,13 @@ def test_bad_csv_records_are_refused(tmp_path, case):
 
 
 def test_bad_files_are_refused(tmp_path):
-    _refused(["nope.csv'", "file not found"], lambda: load(tmp_path / "nope.csv"))
+    message = _refused(["file not found"], lambda: load(tmp_path / "nope.csv"))
+    assert message == f"record {str(tmp_path / 'nope.csv')!r}: file not found"
     (tmp_path / "d.csv").mkdir()
     _refused(["is a directory"], lambda: load(tmp_path / "d.csv"))
     for suffix in (".csv", ".npz", ".mat"):
-        (tmp_path / f"empty{suffix}").write_bytes(b"")
-        _refused(["empty"], lambda s=suffix: load(tmp_path / f"empty{s}"))
+        (tmp_path / f"zero{suffix}").write_bytes(b"")
+        _refused(["is empty (0 bytes)"], lambda s=suffix: load(tmp_path / f"zero{s}"))
     (tmp_path / "junk.npz").write_bytes(b"not a zip archive")
     _refused(["not an NPZ archive"], lambda: load(tmp_path / "junk.npz"))
     (tmp_path / "junk.mat").write_bytes(b"not a MATLAB file at all")
@@ -286,7 +290,9 @@ def test_bad_npz_arrays_are_refused(tmp_path):
         np.savez(tmp_path / f"{name}.npz", **arrays)
         _refused(parts, lambda n=name: load(tmp_path / f"{n}.npz"))
     np.savez(tmp_path / "pickled.npz", t=t, y=np.array([None] * 10, dtype=object))
-    _refused(["array output 'y' cannot be read", "pickled"], lambda: load(tmp_path / "pickled.npz"))
+    _refused(
+        ["array output 'y' cannot be read", "allow_pickle"], lambda: load(tmp_path / "pickled.npz")
+    )
     np.save(tmp_path / "single.npy", t)
     _refused(["single .npy array"], lambda: load(tmp_path / "single.npy", format="npz"))
     np.savez(tmp_path / "open.npz", t=t, y=t)
@@ -295,11 +301,12 @@ def test_bad_npz_arrays_are_refused(tmp_path):
 
 def test_from_arrays_and_save_refuse_too(tmp_path):
     t, y, u, _ = _run(n=10)
-    _refused(["record:", "input 'u' has 9 samples"], lambda: from_arrays(t, y, u[:9]))
-    _refused(
-        ["record 'bench'", "sample 4"],
+    _refused(["record: column input 'u' has 9 samples"], lambda: from_arrays(t, y, u[:9]))
+    message = _refused(
+        ["column output 'y' sample 4 is nan"],
         lambda: from_arrays(t, np.where(t > 0.0035, np.nan, y), source="bench"),
     )
+    assert message.startswith("record 'bench': ")
     _refused(["meta 'kp'"], lambda: from_arrays(t, y, meta={"kp": "fast"}))
     _refused(["cannot be written"], lambda: save(from_arrays(t, y), tmp_path / "no" / "run.csv"))
     _refused(["'.txt'", ".csv or .npz"], lambda: save(from_arrays(t, y), tmp_path / "run.txt"))
