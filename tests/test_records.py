@@ -114,6 +114,10 @@ def test_a_window_keeps_start_le_t_minus_t0_lt_stop_and_starts_at_zero(tmp_path)
     np.savez(tmp_path / "gap.npz", t=np.delete(t, 12), y=np.delete(y, 12))
     assert load(tmp_path / "gap.npz", stop=2.9).n == 12
     _refused(["time 't'", "sample 12"], lambda: load(tmp_path / "gap.npz"))
+    # so is a NaN: named by its sample in the file
+    np.savez(tmp_path / "nan.npz", t=t, y=np.where(np.arange(20) == 9, np.nan, y))
+    assert load(tmp_path / "nan.npz", stop=2.0).n == 8
+    _refused(["output 'y' sample 9 is nan"], lambda: load(tmp_path / "nan.npz", start=1.0))
 
 
 def test_the_time_is_re_based_to_k_dt():
