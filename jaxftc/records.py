@@ -195,6 +195,9 @@ def from_arrays(time, output, input=None, reference=None, *, source="", meta=Non
     """
     where = _where(source)
     given = {"time": time, "output": output, "input": input, "reference": reference}
+    for role in ("time", "output"):
+        if given[role] is None:
+            raise RecordError(f"{where}: the {role} column is required (got {role}=None)")
     chosen = {role: DEFAULT_COLUMNS[role] for role, a in given.items() if a is not None}
     arrays = {role: given[role] for role in chosen}
     scalars = {str(k): _number(where, f"meta {k!r}", v) for k, v in (meta or {}).items()}

@@ -311,6 +311,7 @@ def test_from_arrays_and_save_refuse_too(tmp_path):
         lambda: from_arrays(t, np.where(t > 0.0035, np.nan, y), source="bench"),
     )
     assert message.startswith("record 'bench': ")
+    _refused(["output column is required"], lambda: from_arrays(t, None))
     _refused(["meta 'kp'"], lambda: from_arrays(t, y, meta={"kp": "fast"}))
     _refused(["cannot be written"], lambda: save(from_arrays(t, y), tmp_path / "no" / "run.csv"))
     _refused(["'.txt'", ".csv or .npz"], lambda: save(from_arrays(t, y), tmp_path / "run.txt"))
