@@ -27,6 +27,7 @@ _SUBMODULES = (
     "names",
     "nlga",
     "plants",
+    "records",
     "reference",
     "streams",
 )

@@ -3,6 +3,15 @@
 The plant turns ``(r, dr/dt)`` into the reference state
 (:meth:`jaxftc.plants.Plant.reference_state`); ``dr/dt`` is used with velocity feedforward
 (``reference.feedforward``) and is zero otherwise.
+
+``"recorded"`` follows the samples of a record (:mod:`jaxftc.records`, the scenario's
+``[record]``): :func:`recorded` interpolates them linearly. At a simulation sampled like the
+record (the usual case: the loop is the one that ran) the loop reads exactly the recorded
+samples at its sample instants, as the real controller did, and holding or interpolating would
+be the same; at another rate the linear interpolant keeps the reference continuous (no
+artificial steps for the feedback to react to) and its slope is the samples' finite-difference
+velocity, the feedforward a sampled controller could compute. Past the last sample it holds the
+last value.
 """
 
 from __future__ import annotations
@@ -13,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-KINDS = ("sawtooth", "sine", "square", "constant")
+KINDS = ("sawtooth", "sine", "square", "constant", "recorded")
 
 
 class ReferenceParams(NamedTuple):
@@ -33,6 +42,8 @@ def position(kind: str, t: Array, p: ReferenceParams) -> Array:
         return p.offset + p.amplitude * (phase < 0.5)
     if kind == "constant":
         return p.offset + 0.0 * t
+    if kind == "recorded":
+        raise ValueError("reference kind 'recorded' follows samples: use recorded()")
     raise ValueError(f"reference kind {kind!r} is not one of {', '.join(KINDS)}")
 
 
@@ -40,3 +51,27 @@ def position_and_velocity(kind: str, t: Array, p: ReferenceParams) -> tuple[Arra
     """``(r(t), dr/dt)``; the derivative by forward-mode autodiff (between the jumps of a
     sawtooth or square wave: ``amplitude/period`` and ``0``)."""
     return jax.jvp(lambda s: position(kind, s, p), (t,), (jnp.ones_like(t),))
+
+
+class RecordedSignals(NamedTuple):
+    """Recorded samples the loop follows (:class:`jaxftc.rollout.LoopParams` ``recorded``)."""
+
+    reference: Array | None  # (N,) the recorded reference, or None
+    input: Array | None  # (N,) the recorded input (open-loop records), or None
+    steps: Array  # record samples per loop sample (loop sample time / record sample time)
+
+
+def recorded(samples: Array, position: Array) -> tuple[Array, Array]:
+    """``(value, slope)`` of the linear interpolant of ``samples`` at the fractional sample
+    ``position`` (sample ``k`` of the loop is at ``k * RecordedSignals.steps``); the slope is
+    per record sample (divide by the record's sample time for a rate). Clamped to the first and
+    last samples: a constant, slope 0, outside them."""
+    n = samples.shape[0]
+    last = jnp.asarray(n - 1, position.dtype)
+    position = jnp.clip(position, 0.0, last)
+    i0 = jnp.clip(jnp.floor(position), 0, max(n - 2, 0)).astype(jnp.int32)
+    frac = position - i0.astype(position.dtype)
+    a = jax.lax.dynamic_index_in_dim(samples, i0, keepdims=False)
+    b = jax.lax.dynamic_index_in_dim(samples, jnp.minimum(i0 + 1, n - 1), keepdims=False)
+    slope = jnp.where(position < last, b - a, jnp.zeros_like(a))
+    return a + frac * (b - a), slope

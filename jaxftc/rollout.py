@@ -70,6 +70,7 @@ class LoopParams(NamedTuple):
     window_start: Array  # s
     window_stop: Array  # s
     state_limit: Array  # (n,) |x_j| past which the run is diverged (LoopConfig.limited_states)
+    recorded: reference.RecordedSignals | None = None  # a record's samples the loop follows
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,9 @@ class LoopConfig:
     and the model-based compensator, whose estimates the metrics report, and the oracle).
     Static: a scenario compiles in only the one its ``compensator.kind`` selects, so the
     NLGA-only loop costs what it did."""
+    recorded_input: bool = False
+    """Whether ``u`` is the record's input (``controller.input = "recorded"``: an open-loop
+    record replayed) instead of the feedback and the compensator."""
     noise_stream: str = "per_step"
     """How the key becomes noise: ``"per_step"`` (default) draws sample ``k``'s ``n + 1`` values
     from ``fold_in(key, k)`` inside the loop (no horizon-sized arrays, so the forward memory of
@@ -277,6 +281,7 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         window_start=a(names.value(s, "metrics.window_start")),
         window_stop=a(names.value(s, "metrics.window_stop")),
         state_limit=a(s.simulation.state_limit),
+        recorded=_recorded(s, a),
     )
     config = LoopConfig(
         model,
@@ -291,8 +296,34 @@ def build(scenario: Scenario, dtype=None) -> ClosedLoop:
         friction_offset=fr.offset != 0 or cp.model_offset not in (None, 0.0),
         limited_states=tuple(j for j, v in enumerate(s.simulation.state_limit) if math.isfinite(v)),
         estimators=(estimators.get(cp.kind),) if cp.kind in compensators.RIVALS else (),
+        recorded_input=s.controller.input == "recorded",
     )
     return ClosedLoop(config, params)
+
+
+def _recorded(s: Scenario, a) -> reference.RecordedSignals | None:
+    """The record's samples the scenario's loop follows (``None``: it follows none)."""
+    wants_reference = s.reference.kind == "recorded"
+    wants_input = s.controller.input == "recorded"
+    if not (wants_reference or wants_input):
+        return None
+    record = s.record.load()
+    for wanted, signal, key in (
+        (wants_reference, record.reference, "reference.kind"),
+        (wants_input, record.input, "controller.input"),
+    ):
+        if wanted and signal is None:
+            role = key.split(".")[0]
+            raise ScenarioError(
+                f"{key} = 'recorded': the record {record.source!r} has no {role} column "
+                f"(record.{role} = {getattr(s.record, role)!r})"
+            )
+    steps = s.simulation.sample_time / record.sample_time
+    return reference.RecordedSignals(
+        a(record.reference) if wants_reference else None,
+        a(record.input) if wants_input else None,
+        a(steps),
+    )
 
 
 def plant_friction(cfg: LoopConfig, p: LoopParams, x, z: Array) -> Array:
@@ -478,7 +509,11 @@ def _step(loop, consts: _Constants, state: LoopState, t, k, noise_inputs):
     )
     x, z = state.plant[:nx], state.plant[nx]
     xm = tuple(x[j] + noise_k[j] for j in range(nx))
-    if cfg.feedforward:
+    if cfg.reference == "recorded":
+        r, slope = reference.recorded(p.recorded.reference, k.astype(dtype) * p.recorded.steps)
+        # The slope is per record sample: the rate is slope / (T / steps).
+        r_dot = slope * p.recorded.steps / p.sample_time if cfg.feedforward else zero * r
+    elif cfg.feedforward:
         r, r_dot = reference.position_and_velocity(cfg.reference, t, p.reference)
     else:
         r = reference.position(cfg.reference, t, p.reference)
@@ -502,6 +537,8 @@ def _step(loop, consts: _Constants, state: LoopState, t, k, noise_inputs):
 
     # Control, then the channel (paper Eq. 13-15) with u_k applied over the sample.
     u = f_comp - feedback
+    if cfg.recorded_input:
+        u = reference.recorded(p.recorded.input, k.astype(dtype) * p.recorded.steps)[0]
     if cfg.saturated:
         u = jnp.clip(u, -p.max_input, p.max_input)
     out = decoupled_output(plant)

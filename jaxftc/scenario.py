@@ -19,6 +19,7 @@ from typing import Any
 from . import estimators as _estimators
 from . import friction as _friction
 from . import plants as _plants
+from . import records as _records
 from . import reference as _reference
 from .fields import STATES, ScenarioError, printable, section_from, spec
 from .fields import nonnegative as _nonneg
@@ -78,6 +79,12 @@ class Controller:
     )
     max_input: float = _pos(
         math.inf, "saturation |u| <= max_input of the applied input (inf: none)", allow_inf=True
+    )
+    input: str = _spec(
+        "feedback",
+        str,
+        choices=("feedback", "recorded"),
+        doc="u from the state feedback and the compensator, or the record's input (open loop)",
     )
 
 
@@ -165,6 +172,54 @@ class Reference:
 
 
 @dataclass(frozen=True)
+class Record:
+    file: str | None = _spec(
+        None,
+        str,
+        optional=True,
+        doc="recorded run (CSV, NPZ, EMPS .mat) for reference.kind = "
+        "'recorded' or controller.input = 'recorded' (jaxftc.records)",
+    )
+    format: str = _spec("auto", str, choices=_records.FORMATS, doc="auto: by the file's suffix")
+    time: str = _spec("t", str, doc="column of the sample times, s")
+    output: str = _spec("y", str, doc="column of the measured tracked output")
+    input: str = _spec("u", str, doc="column of the applied input")
+    reference: str = _spec("r", str, doc="column of the reference")
+    input_gain: float = _spec(1.0, float, doc="input = input_gain * column (e.g. N/V)")
+    start: float = _nonneg(0.0, "window of the record kept: from start, s")
+    stop: float | None = _pos(None, "window end, s (default: the record's end)", optional=True)
+
+    def load(self):
+        """The :class:`jaxftc.records.Record` this section names (read once per file state)."""
+        if self.file is None:
+            raise ScenarioError("record.file: not set (name the recorded run)")
+        return _load_record(self, *_file_state(self.file))
+
+
+def _file_state(path: str) -> tuple:
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return (None, None)
+    return (st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_record(section: Record, mtime, size):
+    return _records.load(
+        section.file,
+        format=section.format,
+        time=section.time,
+        output=section.output,
+        input=section.input,
+        reference=section.reference,
+        input_gain=section.input_gain,
+        start=section.start,
+        stop=section.stop,
+    )
+
+
+@dataclass(frozen=True)
 class Noise:
     state_std: tuple = _spec(
         (1e-4, 1e-2, 1e-3, 1e-2),
@@ -243,6 +298,7 @@ class Scenario:
     disturbance: Disturbance = field(default_factory=Disturbance)
     initial: Initial = field(default_factory=Initial)
     metrics: Metrics = field(default_factory=Metrics)
+    record: Record = field(default_factory=Record)
     estimator_gains: tuple = field(default_factory=_default_estimator_gains)
     """``((name, section), ...)``: the section of each estimator with a section of its own
     (:func:`jaxftc.estimators.own_sections`), read as ``scenario.<name>``."""
@@ -495,6 +551,14 @@ def _check_consistency(s: Scenario) -> None:
                 f"sample_time = {sim.sample_time!r} (RK4 stability of the bristle state up to "
                 f"|v| = {LUGRE_MAX_SPEED} m/s)"
             )
+    for key, uses in (
+        ("reference.kind", s.reference.kind == "recorded"),
+        ("controller.input", s.controller.input == "recorded"),
+    ):
+        if uses and s.record.file is None:
+            raise ScenarioError(
+                f"{key} = 'recorded': needs record.file (the recorded run to follow)"
+            )
     if s.compensator.switch_on > sim.duration:
         raise ScenarioError(
             f"compensator.switch_on = {s.compensator.switch_on!r}: must be <= simulation.duration"
@@ -542,6 +606,10 @@ def load(
             raise ScenarioError(f"--config {str(p)!r}: not a UTF-8 text file") from None
         except tomllib.TOMLDecodeError as e:
             raise ScenarioError(f"--config {str(p)!r}: not valid TOML ({e})") from None
+    record = data.get("record")
+    if path is not None and isinstance(record, dict) and isinstance(record.get("file"), str):
+        # A record named in a scenario file is found beside that file.
+        record["file"] = str(Path(path).parent / Path(record["file"]).expanduser())
     extra_names = tuple(extra_sections)
     extras = {k: dict(data.pop(k)) for k in list(data) if k in extra_names}
     scenario = Scenario.from_dict(data)

@@ -73,6 +73,61 @@ def tunable(scenario: Scenario | None = None) -> dict[str, name_table.Name]:
     return dict(sorted(out.items(), key=lambda kv: _rank(rank, kv[1].section)))
 
 
+_FRICTION_USES = {
+    "none": (),
+    "coulomb_viscous": ("coulomb", "viscous"),
+    "stribeck": ("coulomb", "static", "viscous", "stribeck_velocity"),
+    "lugre": (
+        "coulomb",
+        "static",
+        "viscous",
+        "stribeck_velocity",
+        "lugre_stiffness",
+        "lugre_damping",
+    ),
+}
+"""The friction coefficients each model reads (:mod:`jaxftc.friction`)."""
+
+
+def identifiable(scenario: Scenario) -> dict[str, name_table.Name]:
+    """The names a recorded run can inform (:mod:`identification`): the plant's parameters,
+    the coefficients its friction model reads, the friction offset and the initial state;
+    entries of the name table, as :func:`tunable` gives them."""
+    uses = _FRICTION_USES[scenario.friction.model]
+    out = {}
+    for key, entry in name_table.table(scenario.plant_model).items():
+        section, _, field = key.partition(".")
+        if (
+            section == "plant"
+            or (section == "friction" and field in uses)
+            or key == "friction.offset"
+            or key.startswith("initial.state[")
+        ):
+            out[key] = entry
+    return out
+
+
+def _not_identifiable(name: str, scenario: Scenario) -> str | None:
+    """Why the record cannot inform table name ``name`` (``None``: it is not in the table)."""
+    section, _, field = name.partition(".")
+    if name == "friction.smoothing":
+        return "is the fit's friction surrogate itself (set identify.smoothing)"
+    if section == "friction":
+        return (
+            f"is not read by friction.model = {scenario.friction.model!r} (it reads "
+            f"{', '.join(_FRICTION_USES[scenario.friction.model]) or 'nothing'})"
+        )
+    if section == "nominal":
+        return "sets the model of the estimators and the LQR design, not the recorded plant"
+    if section in ("controller", "simulation", "metrics", "reference", "noise", "disturbance"):
+        return "belongs to the loop the record ran in, not to the plant (set it as a value)"
+    if section == "compensator" or ":" in name or section in estimators.own_sections():
+        return "is an estimator's gain: the recorded loop runs no estimator"
+    if section == "filter":
+        return "is an estimator's gain: the recorded loop runs no estimator"
+    return None
+
+
 def _rank(order: list, section: str) -> int:
     return order.index(section) if section in order else len(order)
 
@@ -112,17 +167,34 @@ _DRAWN_IF_ABSOLUTE = ("friction.coulomb", "friction.static", "friction.viscous")
 _DRAWN_IF_ABSOLUTE += ("friction.stribeck_velocity",)
 
 
-def canonical(name: str, field: str = "tuning.params", scenario: Scenario | None = None) -> str:
+def canonical(
+    name: str,
+    field: str = "tuning.params",
+    scenario: Scenario | None = None,
+    identify: bool = False,
+) -> str:
     """The scenario name of a parameter (resolving aliases); ``plant.<key>`` names are checked
-    against ``scenario``'s plant (default the cart-pole).
+    against ``scenario``'s plant (default the cart-pole). ``identify``: the names a record can
+    inform (:func:`identifiable`) instead of the tunable ones.
 
     Raises:
-        ScenarioError: for a name that is not tunable, with the reason or the allowed names.
+        ScenarioError: for a name that is not tunable (identifiable), with the reason or the
+            allowed names.
     """
     if not isinstance(name, str):
         raise ScenarioError(f"{field}: parameter names must be strings, got {name!r}")
     name = ALIASES.get(name.strip(), name.strip())
     scenario = scenario or Scenario()
+    if identify:
+        allowed_names = identifiable(scenario)
+        if name in allowed_names:
+            return name
+        if name in name_table.table(scenario.plant_model):
+            reason = _not_identifiable(name, scenario)
+            raise ScenarioError(f"{field}: parameter {name!r} cannot be identified: it {reason}")
+        raise ScenarioError(
+            f"{field}: unknown parameter {name!r} (allowed: {', '.join(allowed_names)})"
+        )
     allowed_names = tunable(scenario)
     if name in allowed_names:
         if name.startswith("controller.") and scenario.controller.gain is not None:
@@ -156,6 +228,8 @@ class Parameter:
         targets: the paths of the loop leaves it writes (:mod:`jaxftc.names`): its own and
             those that follow it in the scenario.
         redesign: the LQR gain depends on it.
+        log: optimised in log space (a positive parameter); otherwise in its own units (an
+            offset or an initial state, of any sign: identification only).
     """
 
     name: str
@@ -164,6 +238,7 @@ class Parameter:
     high: float
     targets: tuple[tuple, ...]
     redesign: bool = False
+    log: bool = True
 
     @property
     def label(self) -> str:
@@ -248,6 +323,8 @@ def resolve(
     bounds: Mapping[str, tuple[float, float]] | None = None,
     bound_factor: float = 10.0,
     distribution=None,
+    identify: bool = False,
+    field: str = "tuning.params",
 ) -> ParameterSet:
     """Validated tuned parameters for ``scenario``.
 
@@ -259,38 +336,55 @@ def resolve(
         bound_factor: ``> 1``, the default half-width of the box in log space.
         distribution: the :class:`jaxftc.distribution.Distribution` the runs are drawn from
             (refuses tuning a plant parameter that the distribution overwrites), or ``None``.
+        identify: the names are identified from a record (:func:`identifiable`); a parameter
+            of any sign (``friction.offset``, ``initial.state[j]``) is then allowed, in its
+            own units, unbounded unless ``bounds`` gives bounds.
+        field: the setting the names came from, in messages.
 
     Raises:
         ScenarioError: unknown or duplicate names, inverted or non-positive bounds, a
             parameter that is zero or infinite in the scenario (no log), a parameter the
             distribution overwrites.
     """
+    section = field.split(".")[0]
     if isinstance(names, str) or not names:
-        raise ScenarioError(f"tuning.params = {names!r}: must be a non-empty list of names")
-    canon = [canonical(n, scenario=scenario) for n in expand(names, scenario)]
-    table = tunable(scenario)
+        raise ScenarioError(f"{field} = {names!r}: must be a non-empty list of names")
+    canon = [
+        canonical(n, field, scenario=scenario, identify=identify) for n in expand(names, scenario)
+    ]
+    table = identifiable(scenario) if identify else tunable(scenario)
     for n in canon:
         if canon.count(n) > 1:
-            raise ScenarioError(f"tuning.params = {list(names)!r}: {n!r} appears twice")
+            raise ScenarioError(f"{field} = {list(names)!r}: {n!r} appears twice")
     given = {}
     for key, pair in (bounds or {}).items():
-        name = canonical(key, f"tuning.bounds.{key}", scenario)
+        name = canonical(key, f"{section}.bounds.{key}", scenario, identify)
         if name not in canon:
             raise ScenarioError(
-                f"tuning.bounds.{key}: not a tuned parameter (tuned: {', '.join(canon)})"
+                f"{section}.bounds.{key}: not a {'fitted' if identify else 'tuned'} parameter "
+                f"({'fitted' if identify else 'tuned'}: {', '.join(canon)})"
             )
-        given[name] = _check_bounds(f"tuning.bounds.{key}", pair)
+        real = table[name].support == "real"
+        given[name] = _check_bounds(f"{section}.bounds.{key}", pair, positive=not real)
     out = []
     for name in canon:
         _check_not_drawn(name, distribution)
         value = scenario_value(scenario, name)
+        entry = table[name]
+        if entry.support == "real":
+            if not math.isfinite(value):
+                raise ScenarioError(f"{name} = {value!r}: a fitted parameter must be finite")
+            low, high = given.get(name, (-math.inf, math.inf))
+            targets = (entry.path, *(f.path for f in name_table.followers(scenario, name, canon)))
+            initial = float(np.clip(value, low, high))
+            out.append(Parameter(name, initial, low, high, targets, entry.redesign, log=False))
+            continue
         if not (math.isfinite(value) and value > 0):
             raise ScenarioError(
                 f"{name} = {value!r}: a tuned parameter must be finite and > 0 in the scenario "
                 "(it is optimised in log space)"
             )
         low, high = given.get(name, (value / bound_factor, value * bound_factor))
-        entry = table[name]
         # A follower that is tuned itself is written by its own entry, not this one.
         targets = (entry.path, *(f.path for f in name_table.followers(scenario, name, canon)))
         out.append(
@@ -306,7 +400,7 @@ def resolve(
     return ParameterSet(tuple(out))
 
 
-def _check_bounds(field: str, pair) -> tuple[float, float]:
+def _check_bounds(field: str, pair, positive: bool = True) -> tuple[float, float]:
     ok = (
         isinstance(pair, (list, tuple))
         and len(pair) == 2
@@ -318,7 +412,7 @@ def _check_bounds(field: str, pair) -> tuple[float, float]:
     pair = [low, high]
     if not (math.isfinite(low) and math.isfinite(high)):
         raise ScenarioError(f"{field} = {pair!r}: bounds must be finite")
-    if not low > 0:
+    if positive and not low > 0:
         raise ScenarioError(f"{field} = {pair!r}: low must be > 0 (log-space optimisation)")
     if not low < high:
         raise ScenarioError(f"{field} = {pair!r}: low must be below high (bounds are inverted)")
