@@ -163,6 +163,7 @@ class Identified:
         for i, n in enumerate(self.names):
             entry = {"value": float(self.values[i]), "std_error": float(self.std_errors[i])}
             if self.fit is not None:
+                entry["std_error_sandwich"] = float(self.fit.std_errors_sandwich[i])
                 entry["std_error_white"] = float(self.fit.std_errors_white[i])
             params[n] = entry
         out = {
@@ -172,7 +173,11 @@ class Identified:
                 "names": list(self.names),
                 "matrix": [[_num(x) for x in row] for row in self.correlation],
             },
-            "covariance_estimator": _COVARIANCE_TEXT[self.method],
+            "covariance_estimator": _COVARIANCE_TEXT[
+                self.method
+                if self.fit is None
+                else ("bootstrap" if self.fit.covariance_method != "sandwich" else "sandwich")
+            ],
             "fit": {
                 "rmse": self.rmse,
                 "relative_error_percent": self.relative_error,
@@ -208,7 +213,12 @@ class Identified:
 
 
 _COVARIANCE_TEXT = {
-    "output_error": "sandwich (J^T J)^-1 S (J^T J)^-1, S the Newey-West (Bartlett) long-run "
+    "bootstrap": "parametric bootstrap, linearised: the identified loop simulated with the "
+    "scenario's noise (noise.state_std) for settings.bootstrap seeds, each replicate's output "
+    "deviation mapped to parameters by one Gauss-Newton step; std_error_sandwich (Newey-West) "
+    "and std_error_white (s^2 (J^T J)^-1) beside it are too small on closed-loop records with "
+    "velocity reversals (docs/identify.md)",
+    "sandwich": "sandwich (J^T J)^-1 S (J^T J)^-1, S the Newey-West (Bartlett) long-run "
     "covariance of the scores J_t e_t over fit.hac_lags lags: the closed loop feeds the "
     "measurement noise back, so the residuals are coloured; std_error_white is s^2 (J^T J)^-1",
     "idim": "ordinary least squares s^2 (W^T W)^-1 on the decimated rows",
@@ -231,6 +241,7 @@ def identify(
     max_steps: int = 50,
     smoothing: float | None = DEFAULT_SMOOTHING,
     seed: int = 0,
+    bootstrap: int = 32,
     validate: Record | None = None,
     idim_options: Mapping | None = None,
     dtype=None,
@@ -252,7 +263,10 @@ def identify(
         max_steps: output error: the most Levenberg-Marquardt steps.
         smoothing: output error: the friction's ``tanh`` smoothing during the fit
             (:data:`DEFAULT_SMOOTHING`); ``None`` keeps the scenario's.
-        seed: the random starts' seed.
+        seed: the random starts' seed (and the bootstrap's).
+        bootstrap: output error: replicates of the parametric bootstrap of the standard
+            errors, simulated with the scenario's noise (``noise.state_std``: set it to the
+            sensors' levels); 0, or a scenario without noise: the Newey-West sandwich.
         validate: a second record, on which the identified loop's output error is reported.
         idim_options: keyword arguments of :func:`identification.idim.idim` (filter, decimation,
             margin).
@@ -324,11 +338,13 @@ def identify(
             starts=starts,
             max_steps=max_steps,
             seed=seed,
+            noise=(scenario.noise.state_std, scenario.disturbance.std),
+            bootstrap=bootstrap,
             log=log,
             check_interrupt=check_interrupt,
         )
         values, errors, corr = fit.values, fit.std_errors, fit.correlation
-        settings.update(starts=starts, max_steps=max_steps)
+        settings.update(starts=starts, max_steps=max_steps, bootstrap=bootstrap)
         smoothing_used = fit_s.friction.smoothing
     identified = identified_scenario(scenario, pset.names, values)
     rmse, rel, simulated = _output_error(identified, record, dtype)

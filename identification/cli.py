@@ -107,9 +107,21 @@ def add_identify_options(parser: argparse.ArgumentParser) -> None:
         metavar="EPS",
         help="friction sign(v) -> tanh(v/EPS) during the fit, sliding-velocity unit",
     )
-    g.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the random starts")
     g.add_argument(
-        "--validate", metavar="FILE", help="a second record to report the fit on, same columns (default: none)"
+        "--bootstrap",
+        type=int,
+        default=32,
+        metavar="B",
+        help="replicates of the parametric bootstrap of the standard errors, simulated with the "
+        "scenario's noise.state_std (0: the Newey-West sandwich)",
+    )
+    g.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="seed of the random starts and bootstrap"
+    )
+    g.add_argument(
+        "--validate",
+        metavar="FILE",
+        help="a second record to report the fit on, same columns (default: none)",
     )
     g = parser.add_argument_group("idim (also used for the friction figure's points)")
     g.add_argument("--cutoff", type=float, default=100.0, metavar="HZ", help="low-pass cutoff")
@@ -155,7 +167,30 @@ def _scenario(args):
     scenario, _ = load_scenario_args(args, tool_sections())
     if scenario.record.file is None:
         raise ScenarioError("RECORD: no record given (name the file, or set record.file)")
+    record = scenario.record.load()
+    if set(EMPS_LOOP) <= set(record.meta) and scenario.plant.kind == "linear_axis":
+        # The published EMPS files carry the loop they ran in; the user's --set still wins.
+        args.overrides[:0] = emps_loop(record.meta)
+        scenario, _ = load_scenario_args(args, tool_sections())
     return scenario
+
+
+EMPS_LOOP = ("gtau", "kp", "kv")
+"""The scalars of an EMPS file that give its loop."""
+
+
+def emps_loop(meta: dict) -> list[str]:
+    """The scenario overrides of the loop an EMPS record ran in: the P-P cascade
+    ``vir = kv (kp (qg - qm) - dqm/dt)`` as the state feedback ``u = -K (x - x_ref)`` with
+    ``K = gtau kv [kp, 1]`` (no velocity feedforward), the drive's +-10 V saturation."""
+    from jaxftc.plants.linear_axis import VOLTAGE_LIMIT
+
+    gtau, kp, kv = (float(meta[k]) for k in EMPS_LOOP)
+    return [
+        f"controller.gain=[{gtau * kv * kp!r}, {gtau * kv!r}]",
+        f"controller.max_input={abs(gtau) * VOLTAGE_LIMIT!r}",
+        "reference.feedforward=false",
+    ]
 
 
 def _bounds(texts) -> dict:
@@ -209,6 +244,7 @@ def cmd_identify(args) -> int:
             max_steps=args.max_steps,
             smoothing=args.smoothing,
             seed=args.seed,
+            bootstrap=args.bootstrap,
             validate=validate,
             idim_options={"cutoff": args.cutoff, "order": args.order, "decimate": args.decimate},
             log=log,

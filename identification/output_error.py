@@ -13,12 +13,22 @@ changes, and the bounds hold without a projection: the MINUIT/lmfit convention);
 any sign (an offset) is ``z`` times its scale, or the logistic map between its bounds when it
 has bounds.
 
-Standard errors (:func:`covariance`): the Gauss-Newton form ``s^2 (J^T J)^-1`` assumes white
-residuals, but in a closed-loop record the measurement noise is fed back through the
-controller, so the residuals are coloured and that form is too small. The reported covariance is
-the sandwich ``(J^T J)^-1 S (J^T J)^-1`` with ``S`` the Newey-West (Bartlett-kernel) long-run
-covariance of the scores ``J_t e_t`` (``statsmodels``' ``S_hac_simple``), over as many lags as
-the residuals stay correlated (:func:`hac_lags`). Both are reported.
+Standard errors. The Gauss-Newton form ``s^2 (J^T J)^-1`` assumes white residuals, but in a
+closed-loop record the measurement noise is fed back through the controller: the residuals are
+coloured, and near every velocity reversal the noise-driven motion meets the friction's sign, a
+nonlinear effect no residual-based formula sees. Three covariances are computed:
+
+- ``white``, the Gauss-Newton form (too small: reported for comparison);
+- ``sandwich`` (:func:`covariance`), ``(J^T J)^-1 S (J^T J)^-1`` with ``S`` the Newey-West
+  (Bartlett-kernel) long-run covariance of the scores ``J_t e_t`` (``statsmodels``'
+  ``S_hac_simple``) over as many lags as the residuals stay correlated (:func:`hac_lags`):
+  right for coloured additive noise, still too small when the reversals dominate;
+- ``bootstrap`` (:func:`bootstrap_covariance`, reported when the scenario has noise): a
+  parametric bootstrap, linearised. The identified loop is simulated with the scenario's
+  measurement noise for :data:`BOOTSTRAP` seeds, and each replicate's output deviation from the
+  noise-free output is mapped to parameters by one Gauss-Newton step. It sees what the noise
+  does in the loop, reversals included, at the cost of a rollout per replicate (not a refit);
+  its calibration on known-truth records is measured in docs/identify.md.
 """
 
 from __future__ import annotations
@@ -40,6 +50,10 @@ START_SPREAD = 2.0
 value (positive parameters) or within ``+-`` its scale (others), inside the bounds."""
 
 
+BOOTSTRAP = 32
+"""Default replicates of the parametric bootstrap of the standard errors."""
+BOOTSTRAP_SEED = 7919
+"""Offset of the bootstrap's seeds from the fit's seed (its noise differs from any record's)."""
 PATIENCE = 3
 """Steps without a relative cost decrease of ``rtol`` after which a start has converged."""
 
@@ -51,7 +65,9 @@ class Fit:
     Attributes:
         names: the fitted parameters' scenario names.
         values: the best start's values, ``(p,)``, in the scenario's units.
-        covariance: the sandwich (Newey-West) covariance of ``values`` (module docstring).
+        covariance: the reported covariance of ``values``: the parametric bootstrap's where
+            the loop has noise to draw, else the sandwich (``covariance_method`` says which).
+        covariance_sandwich: the Newey-West sandwich (module docstring).
         covariance_white: the Gauss-Newton form ``s^2 (J^T J)^-1``.
         lags: the Newey-West lags used.
         rmse: root mean square output error at ``values`` (the output's unit).
@@ -61,14 +77,17 @@ class Fit:
         interrupted: stopped by Ctrl-C (``values`` are the best so far).
         start_values: every start's final values, ``(starts, p)``; ``start_rmse`` their RMSE.
         history: ``(iteration, best rmse, best values)`` per iteration.
-        residual: ``e`` at ``values``; ``simulated``: ``y_sim`` there.
+        residual: ``e`` at ``values``; ``simulated``: ``y_sim`` there; ``jacobian``: its
+            derivative ``(N, p)`` with respect to the values.
         wall_time: seconds of :func:`fit`, compile included.
     """
 
     names: tuple[str, ...]
     values: np.ndarray
     covariance: np.ndarray
+    covariance_sandwich: np.ndarray
     covariance_white: np.ndarray
+    covariance_method: str
     lags: int
     rmse: float
     relative_error: float
@@ -80,11 +99,16 @@ class Fit:
     history: list = field(repr=False)
     residual: np.ndarray = field(repr=False)
     simulated: np.ndarray = field(repr=False)
+    jacobian: np.ndarray = field(repr=False, default=None)
     wall_time: float = 0.0
 
     @property
     def std_errors(self) -> np.ndarray:
         return np.sqrt(np.diag(self.covariance))
+
+    @property
+    def std_errors_sandwich(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance_sandwich))
 
     @property
     def std_errors_white(self) -> np.ndarray:
@@ -162,6 +186,35 @@ def hac_lags(residual: np.ndarray) -> int:
     return int(min(max(2 * first, rule), n // 4))
 
 
+def bootstrap_covariance(loop, params, values, simulated, jacobians, noise, replicates, seed):
+    """Covariances ``(records, p, p)`` of the fitted ``values`` by a parametric bootstrap,
+    linearised: the recorded loop is simulated at each record's ``values`` with the noise
+    ``(state_std, disturbance_std)`` of ``replicates`` seeds, and each replicate's output
+    deviation from the noise-free ``simulated`` output is mapped to parameters by one
+    Gauss-Newton step, ``pinv(J) (y_b - y_sim)`` (module docstring)."""
+    dtype = loop.params.sample_time.dtype
+    state_std, disturbance_std = noise
+    noisy = loop.replace(
+        noise_std=jnp.asarray(state_std, dtype),
+        disturbance_std=jnp.asarray(disturbance_std, dtype),
+    )
+    plant = loop.config.plant
+    n = plant.n_states
+
+    def measured_output(v, key):
+        traj, _ = rollout(params.apply(noisy, v), key)
+        return plant.tracked_output(tuple(traj.measured_state[:, j] for j in range(n)))
+
+    keys = jax.random.split(jax.random.key(seed + BOOTSTRAP_SEED), replicates)
+    runs = jax.jit(jax.vmap(measured_output, in_axes=(None, 0)))
+    out = []
+    for r in range(values.shape[0]):
+        d = np.asarray(runs(values[r], keys), np.float64) - simulated[r][None]
+        delta = d @ np.linalg.pinv(jacobians[r]).T
+        out.append(np.atleast_2d(np.cov(delta, rowvar=False)))
+    return np.stack(out)
+
+
 def covariance(jacobian: np.ndarray, residual: np.ndarray, lags: int | None = None):
     """``(sandwich, white, lags)`` covariances of least-squares estimates whose residuals are
     ``residual`` and whose output Jacobian is ``jacobian`` ``(N, p)`` (module docstring)."""
@@ -175,7 +228,13 @@ def covariance(jacobian: np.ndarray, residual: np.ndarray, lags: int | None = No
     return bread @ meat @ bread, white, lags
 
 
-def fit(
+def fit(loop: ClosedLoop, params: ParameterSet, measured, **options) -> Fit:
+    """Fit ``params`` of ``loop`` to the ``measured`` output ``(n_steps,)``: :func:`fit_many`
+    of one record."""
+    return fit_many(loop, params, np.asarray(measured)[None], **options)[0]
+
+
+def fit_many(
     loop: ClosedLoop,
     params: ParameterSet,
     measured,
@@ -184,69 +243,86 @@ def fit(
     max_steps: int = 50,
     seed: int = 0,
     rtol: float = 1e-9,
+    noise: tuple | None = None,
+    bootstrap: int = BOOTSTRAP,
     log: Callable[[str], None] | None = None,
     check_interrupt: Callable[[], None] | None = None,
-) -> Fit:
-    """Fit ``params`` of ``loop`` to the ``measured`` output (module docstring).
+) -> list[Fit]:
+    """Fit ``params`` of ``loop`` to each of the ``measured`` outputs (module docstring): the
+    records of one loop that differ only in their measured output (repeated runs), every
+    start of every record solved side by side in one program.
 
     Args:
         loop: the noise-free loop of the record (its ``n_steps`` = the record's samples).
         params: the fitted parameters (:func:`tuning.parameters.resolve` with
             ``identify=True``), starting at the scenario's values.
-        measured: ``(n_steps,)`` the recorded output.
-        starts: starting points (the scenario's values and ``starts - 1`` random ones,
-            :func:`draw_starts`), solved side by side (``vmap``).
+        measured: ``(records, n_steps)`` the recorded outputs.
+        starts: starting points per record (the scenario's values and ``starts - 1`` random
+            ones, :func:`draw_starts`), solved side by side (``vmap``).
         max_steps: the most solver steps.
         seed: seed of the random starts.
         rtol: a start has converged when :data:`PATIENCE` steps in a row lowered its cost by
             less than ``rtol`` of itself (a rejected step lowers it by nothing).
+        noise: ``(state_std, disturbance_std)`` of the recorded loop (the scenario's), for
+            the parametric bootstrap (:func:`bootstrap_covariance`); ``None`` or zero: none.
+        bootstrap: replicates of the parametric bootstrap (0: the sandwich is reported).
         log: called with a progress line per iteration.
         check_interrupt: called between iterations; a ``KeyboardInterrupt`` it raises ends
             the fit with the best values so far (``Fit.interrupted``).
+
+    Returns:
+        One :class:`Fit` per record.
     """
     import equinox as eqx
     import optimistix as optx
 
     t0 = time.perf_counter()
     dtype = loop.params.sample_time.dtype
-    y = jnp.asarray(measured, dtype)
+    measured = np.asarray(measured, np.float64)
+    records, n = measured.shape
+    ys = jnp.asarray(measured, dtype)
     key = jax.random.key(0)  # the loop is noise free: the key draws nothing that matters
     tf = _Transform(params)
     starts_values = draw_starts(params, starts, seed)
-    z0 = jnp.asarray(np.stack([tf.coordinates(v) for v in starts_values]), dtype)
+    z_start = np.stack([tf.coordinates(v) for v in starts_values])
+    z0 = jnp.asarray(np.tile(z_start, (records, 1)), dtype)  # row = record * starts + start
+    owner = jnp.repeat(jnp.arange(records), starts)
 
-    def residual(z, scale):
-        # Scaled so that the cost starts at 1/2: the trust region's first radius then suits it.
-        return (simulated_output(loop, params, tf.values(z), key) - y) / scale, None
+    def residual(z, args):
+        # Scaled so that each cost starts near 1/2: the trust region's first radius suits it.
+        scale, i = args
+        return (simulated_output(loop, params, tf.values(z), key) - ys[i]) / scale, None
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=rtol)
-    f_struct = jax.ShapeDtypeStruct(y.shape, dtype)
+    f_struct = jax.ShapeDtypeStruct((n,), dtype)
     opts, tags = {}, frozenset()
+    rows = eqx.if_array(0)
     init = eqx.filter_jit(
-        eqx.filter_vmap(
-            lambda z, a: solver.init(residual, z, a, opts, f_struct, None, tags),
-            in_axes=(eqx.if_array(0), None),
-        )
+        eqx.filter_vmap(lambda z, a: solver.init(residual, z, a, opts, f_struct, None, tags))
     )
     step = eqx.filter_jit(
         eqx.filter_vmap(
-            lambda z, s, a: solver.step(residual, z, a, opts, s, tags),
-            in_axes=(eqx.if_array(0), eqx.if_array(0), None),
+            lambda z, s, a: solver.step(residual, z, a, opts, s, tags), in_axes=(rows, rows, rows)
         )
     )
-    cost = eqx.filter_jit(
-        eqx.filter_vmap(
-            lambda z, a: jnp.sum(residual(z, a)[0] ** 2), in_axes=(eqx.if_array(0), None)
-        )
-    )
-    one = jnp.ones((), dtype)
-    scale = float(np.sqrt(np.asarray(cost(z0, one))[0])) or 1.0
-    scale = jnp.asarray(scale, dtype)
-    n = len(y)
-    zs, states = z0, init(z0, scale)
-    costs = np.asarray(cost(zs, scale))
-    best = _best(costs)
-    history = [(0, _rmse(costs[best], scale, n), np.asarray(tf.values(zs[best])))]
+    cost = eqx.filter_jit(eqx.filter_vmap(lambda z, a: jnp.sum(residual(z, a)[0] ** 2)))
+    first = np.sqrt(np.asarray(cost(z0, (jnp.ones(len(owner), dtype), owner))))
+    scales = np.repeat(np.where(first[::starts] > 0, first[::starts], 1.0), starts)
+    args = (jnp.asarray(scales, dtype), owner)
+    zs, states = z0, init(z0, args)
+    costs = np.asarray(cost(zs, args))
+
+    def best_rows():
+        finite = np.where(np.isfinite(costs), costs, np.inf).reshape(records, starts)
+        return np.argmin(finite, axis=1) + starts * np.arange(records)
+
+    def rmse_of(rows_):
+        return np.sqrt(np.maximum(costs[rows_], 0.0)) * scales[rows_] / math.sqrt(n)
+
+    best = best_rows()
+    history = [
+        [(0, float(rmse_of(best)[r]), np.asarray(tf.values(zs[best[r]])))] for r in range(records)
+    ]
     converged = np.zeros(len(costs), bool)
     stalled = np.zeros(len(costs), int)
     interrupted = False
@@ -259,62 +335,76 @@ def fit(
             interrupted = True
             iterations -= 1
             break
-        new_zs, states, _ = step(zs, states, scale)
-        new_costs = np.asarray(cost(new_zs, scale))
+        new_zs, states, _ = step(zs, states, args)
+        new_costs = np.asarray(cost(new_zs, args))
         gain = (costs - new_costs) / np.maximum(costs, 1e-300)
         stalled = np.where(gain < rtol, stalled + 1, 0)
         converged = converged | (stalled >= PATIENCE)
         zs, costs = new_zs, new_costs
-        best = _best(costs)
-        values = np.asarray(tf.values(zs[best]))
-        history.append((iterations, _rmse(costs[best], scale, n), values))
+        best = best_rows()
+        errors = rmse_of(best)
+        for r in range(records):
+            history[r].append((iterations, float(errors[r]), np.asarray(tf.values(zs[best[r]]))))
         if log is not None:
-            text = ", ".join(f"{k} {v:.6g}" for k, v in zip(params.names, values, strict=True))
+            if records == 1:
+                values = history[0][-1][2]
+                text = ", ".join(f"{k} {v:.6g}" for k, v in zip(params.names, values, strict=True))
+            else:
+                text = f"{int(np.sum(converged[best]))}/{records} records converged"
             log(
                 f"identify: iteration {iterations}/{max_steps}: rms error "
-                f"{history[-1][1]:.4g}, {text}"
+                f"{errors.max():.4g}, {text}"
             )
-        if converged[best]:
+        if np.all(converged[best]):
             break
-    values = np.asarray(tf.values(zs[best]), np.float64)
+    values = np.asarray(jax.vmap(tf.values)(zs[best]), np.float64)
     vals = jnp.asarray(values, dtype)
-    simulated = np.asarray(jax.jit(lambda v: simulated_output(loop, params, v, key))(vals))
-    jac = np.asarray(
-        jax.jit(jax.jacfwd(lambda v: simulated_output(loop, params, v, key)))(vals), np.float64
-    )
-    e = simulated - np.asarray(measured, np.float64)
-    for name, column in zip(params.names, jac.T, strict=True):
-        if not np.any(column != 0):
-            raise ScenarioError(
-                f"identify.params: {name!r} cannot be identified from this record: the "
-                "simulated output does not depend on it"
+
+    def simulate(v):
+        return simulated_output(loop, params, v, key)
+
+    simulated = np.asarray(jax.jit(jax.vmap(simulate))(vals), np.float64)
+    jacobians = np.asarray(jax.jit(jax.vmap(jax.jacfwd(simulate)))(vals), np.float64)
+    boot = None
+    if bootstrap and noise is not None and (np.any(np.asarray(noise[0]) > 0) or noise[1] > 0):
+        boot = bootstrap_covariance(
+            loop, params, vals, simulated, jacobians, noise, bootstrap, seed
+        )
+    wall = time.perf_counter() - t0
+    out = []
+    all_starts = np.asarray(jax.vmap(tf.values)(zs), np.float64).reshape(records, starts, -1)
+    start_rmse = (np.sqrt(np.maximum(costs, 0.0)) * scales / math.sqrt(n)).reshape(records, starts)
+    for r in range(records):
+        jac = jacobians[r]
+        e = simulated[r] - measured[r]
+        for name, column in zip(params.names, jac.T, strict=True):
+            if not np.any(column != 0):
+                raise ScenarioError(
+                    f"identify.params: {name!r} cannot be identified from this record: the "
+                    "simulated output does not depend on it"
+                )
+        sandwich, white, lags = covariance(jac, e)
+        out.append(
+            Fit(
+                names=params.names,
+                values=values[r],
+                covariance=sandwich if boot is None else boot[r],
+                covariance_sandwich=sandwich,
+                covariance_white=white,
+                covariance_method="sandwich" if boot is None else f"bootstrap ({bootstrap})",
+                lags=lags,
+                rmse=float(np.sqrt(np.mean(e**2))),
+                relative_error=float(100 * np.linalg.norm(e) / np.linalg.norm(measured[r])),
+                iterations=iterations,
+                converged=bool(converged[best[r]]),
+                interrupted=interrupted,
+                start_values=all_starts[r],
+                start_rmse=start_rmse[r],
+                history=history[r],
+                residual=e,
+                simulated=simulated[r],
+                jacobian=jac,
+                wall_time=wall,
             )
-    sandwich, white, lags = covariance(jac, e)
-    start_values = np.stack([np.asarray(tf.values(z)) for z in zs])
-    return Fit(
-        names=params.names,
-        values=values,
-        covariance=sandwich,
-        covariance_white=white,
-        lags=lags,
-        rmse=float(np.sqrt(np.mean(e**2))),
-        relative_error=float(100 * np.linalg.norm(e) / np.linalg.norm(measured)),
-        iterations=iterations,
-        converged=bool(converged[best]),
-        interrupted=interrupted,
-        start_values=start_values,
-        start_rmse=np.array([_rmse(c, scale, n) for c in costs]),
-        history=history,
-        residual=e,
-        simulated=simulated,
-        wall_time=time.perf_counter() - t0,
-    )
-
-
-def _best(costs: np.ndarray) -> int:
-    finite = np.where(np.isfinite(costs), costs, np.inf)
-    return int(np.argmin(finite))
-
-
-def _rmse(cost: float, scale: float, n: int) -> float:
-    return float(math.sqrt(max(float(cost), 0.0)) * scale / math.sqrt(n))
+        )
+    return out
