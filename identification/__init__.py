@@ -36,11 +36,35 @@ from jaxftc.records import Record
 
 METHODS = ("output_error", "idim")
 DEFAULT_SMOOTHING = 1e-4
-"""Default ``tanh`` smoothing of the friction's sign during an output-error fit, in the
-sliding-velocity unit (m/s, rad/s): small enough that its bias is below the standard errors on
-EMPS-like records (docs/identify.md), large enough for the gradient to see the Coulomb force."""
+"""The smallest default ``tanh`` smoothing of the friction's sign during an output-error fit, in
+the sliding-velocity unit (m/s, rad/s): its bias is below the standard errors on EMPS-like
+records (docs/identify.md). :func:`default_smoothing` raises it where RK4 needs it."""
 
-__all__ = ["METHODS", "Identified", "fit_loop", "fit_scenario", "default_params", "identify"]
+
+def default_smoothing(scenario: Scenario) -> float:
+    """The fit's default smoothing for ``scenario``: :data:`DEFAULT_SMOOTHING`, raised so that
+    the smoothed friction's slope stays within explicit RK4's stability, ``h |g_v| Fs / eps
+    <= 2`` (``h`` the integration step, ``g_v`` the input's gain on the sliding velocity, ``Fs``
+    the larger of the Coulomb and breakaway forces): the linear axis keeps about 1e-4 m/s, the
+    two-mass drive's light motor needs some 7e-3 rad/s."""
+    plant = scenario.plant_model
+    params = plant.params(scenario.plant, np.float64)
+    x = tuple(float(v) for v in scenario.initial.state)
+    gain = abs(float(plant.input_field(x, params)[plant.velocity_index]))
+    fr = scenario.friction
+    h = scenario.simulation.sample_time / scenario.simulation.substeps
+    return max(DEFAULT_SMOOTHING, h * gain * max(fr.coulomb, fr.static) / 2.0)
+
+
+__all__ = [
+    "METHODS",
+    "Identified",
+    "default_params",
+    "default_smoothing",
+    "fit_loop",
+    "fit_scenario",
+    "identify",
+]
 
 
 def default_params(scenario: Scenario) -> list[str]:
@@ -67,7 +91,8 @@ def fit_scenario(scenario: Scenario, record: Record, smoothing: float | None) ->
     time and length, no noise and no disturbance (the fit compares the noise-free loop with the
     measurement), no compensator, the plant at rest at the record's first output, the friction
     ``tanh``-smoothed by ``smoothing`` (``None``: as the scenario has it). The recorded
-    reference (or input) itself is attached by :func:`fit_loop`."""
+    reference (or input) itself is attached by :func:`fit_loop` (from the record in memory,
+    so the scenario needs no ``record.file``)."""
     plant = scenario.plant_model
     n = plant.n_states
     initial = [0.0] * n
@@ -87,9 +112,7 @@ def fit_scenario(scenario: Scenario, record: Record, smoothing: float | None) ->
         overrides["friction.smoothing"] = smoothing
     if record.closed_loop:
         overrides["controller.input"] = "feedback"
-    elif record.input is not None:
-        overrides["controller.input"] = "recorded"
-    else:
+    elif record.input is None:
         raise ScenarioError(
             f"record {record.source or '(arrays)'!r}: it has neither a reference nor an input, "
             "so nothing drives the loop (name record.reference or record.input)"
@@ -239,7 +262,7 @@ def identify(
     bounds: Mapping[str, tuple[float, float]] | None = None,
     starts: int = 4,
     max_steps: int = 50,
-    smoothing: float | None = DEFAULT_SMOOTHING,
+    smoothing: float | None = None,
     seed: int = 0,
     bootstrap: int = 32,
     validate: Record | None = None,
@@ -261,8 +284,8 @@ def identify(
         starts: output error: starting points solved side by side (the scenario's values
             first, then random ones around them).
         max_steps: output error: the most Levenberg-Marquardt steps.
-        smoothing: output error: the friction's ``tanh`` smoothing during the fit
-            (:data:`DEFAULT_SMOOTHING`); ``None`` keeps the scenario's.
+        smoothing: output error: the friction's ``tanh`` smoothing during the fit (``None``:
+            :func:`default_smoothing` of the scenario at the record's sample time).
         seed: the random starts' seed (and the bootstrap's).
         bootstrap: output error: replicates of the parametric bootstrap of the standard
             errors, simulated with the scenario's noise (``noise.state_std``: set it to the
@@ -295,6 +318,10 @@ def identify(
             "friction)"
         )
     names = list(params) if params is not None else default_params(scenario)
+    if method == "output_error" and smoothing is None:
+        smoothing = default_smoothing(
+            scenario.with_overrides({"simulation.sample_time": record.sample_time})
+        )
     fit_s = fit_scenario(scenario, record, smoothing if method == "output_error" else None)
     pset = resolve(fit_s, names, bounds, identify=True, field="identify.params")
     settings = {

@@ -103,9 +103,9 @@ def add_identify_options(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--smoothing",
         type=float,
-        default=DEFAULT_SMOOTHING,
         metavar="EPS",
-        help="friction sign(v) -> tanh(v/EPS) during the fit, sliding-velocity unit",
+        help=f"friction sign(v) -> tanh(v/EPS) during the fit, sliding-velocity unit (default: "
+        f"{DEFAULT_SMOOTHING:g}, raised where RK4 at the record's sample time needs it)",
     )
     g.add_argument(
         "--bootstrap",
@@ -273,6 +273,8 @@ def cmd_identify(args) -> int:
 
 def write(result, scenario, record, out: Path) -> None:
     """``identified.json``, ``identified.toml`` and ``replay.toml`` in ``out``."""
+    from identification import fit_scenario
+
     out.mkdir(parents=True, exist_ok=True)
     data = provenance.record(
         result.scenario, seed=result.settings["seed"], identified=result.to_json()
@@ -293,6 +295,8 @@ def write(result, scenario, record, out: Path) -> None:
             "simulation.sample_time": record.sample_time,
             "compensator.kind": "none",
             "compensator.switch_on": 0.0,
+            # as the fit ran it: at rest at the record's first output
+            "initial.state": list(fit_scenario(result.scenario, record, None).initial.state),
         }
     )
     provenance.atomic_write_bytes(

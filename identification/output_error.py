@@ -54,8 +54,9 @@ BOOTSTRAP = 32
 """Default replicates of the parametric bootstrap of the standard errors."""
 BOOTSTRAP_SEED = 7919
 """Offset of the bootstrap's seeds from the fit's seed (its noise differs from any record's)."""
-PATIENCE = 3
-"""Steps without a relative cost decrease of ``rtol`` after which a start has converged."""
+PATIENCE = 12
+"""Steps without a relative cost decrease of ``rtol`` after which a start has stalled (a start
+whose trust region shrinks a few times before its first accepted step has not)."""
 
 
 @dataclass(frozen=True)
@@ -242,7 +243,7 @@ def fit_many(
     starts: int = 4,
     max_steps: int = 50,
     seed: int = 0,
-    rtol: float = 1e-9,
+    rtol: float = 1e-6,
     noise: tuple | None = None,
     bootstrap: int = BOOTSTRAP,
     log: Callable[[str], None] | None = None,
@@ -261,8 +262,9 @@ def fit_many(
             ones, :func:`draw_starts`), solved side by side (``vmap``).
         max_steps: the most solver steps.
         seed: seed of the random starts.
-        rtol: a start has converged when :data:`PATIENCE` steps in a row lowered its cost by
-            less than ``rtol`` of itself (a rejected step lowers it by nothing).
+        rtol: a start has converged when an accepted step changed its coordinates and its
+            residuals by less than ``rtol`` of themselves (optimistix's Cauchy criterion), or
+            :data:`PATIENCE` steps in a row lowered its cost by less than ``rtol`` of itself.
         noise: ``(state_std, disturbance_std)`` of the recorded loop (the scenario's), for
             the parametric bootstrap (:func:`bootstrap_covariance`); ``None`` or zero: none.
         bootstrap: replicates of the parametric bootstrap (0: the sandwich is reported).
@@ -339,7 +341,7 @@ def fit_many(
         new_costs = np.asarray(cost(new_zs, args))
         gain = (costs - new_costs) / np.maximum(costs, 1e-300)
         stalled = np.where(gain < rtol, stalled + 1, 0)
-        converged = converged | (stalled >= PATIENCE)
+        converged = converged | np.asarray(states.terminate) | (stalled >= PATIENCE)
         zs, costs = new_zs, new_costs
         best = best_rows()
         errors = rmse_of(best)

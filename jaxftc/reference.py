@@ -62,16 +62,26 @@ class RecordedSignals(NamedTuple):
 
 
 def recorded(samples: Array, position: Array) -> tuple[Array, Array]:
-    """``(value, slope)`` of the linear interpolant of ``samples`` at the fractional sample
-    ``position`` (sample ``k`` of the loop is at ``k * RecordedSignals.steps``); the slope is
-    per record sample (divide by the record's sample time for a rate). Clamped to the first and
-    last samples: a constant, slope 0, outside them."""
+    """``(value, slope)`` of ``samples`` at the fractional sample ``position`` (sample ``k`` of
+    the loop is at ``k * RecordedSignals.steps``): the value linearly interpolated, the slope
+    the central differences ``(s[i+1] - s[i-1]) / 2`` linearly interpolated (one-sided at the
+    ends), per record sample: divide by the record's sample time for a rate. Central, because
+    the slope of the segment ahead would lead the velocity by half a sample. Held at the first
+    and last samples outside them."""
     n = samples.shape[0]
     last = jnp.asarray(n - 1, position.dtype)
+    inside = position < last
     position = jnp.clip(position, 0.0, last)
     i0 = jnp.clip(jnp.floor(position), 0, max(n - 2, 0)).astype(jnp.int32)
     frac = position - i0.astype(position.dtype)
-    a = jax.lax.dynamic_index_in_dim(samples, i0, keepdims=False)
-    b = jax.lax.dynamic_index_in_dim(samples, jnp.minimum(i0 + 1, n - 1), keepdims=False)
-    slope = jnp.where(position < last, b - a, jnp.zeros_like(a))
-    return a + frac * (b - a), slope
+
+    def at(i):
+        return jax.lax.dynamic_index_in_dim(samples, jnp.clip(i, 0, n - 1), keepdims=False)
+
+    def central(i):  # (s[i+1] - s[i-1]) / 2, one-sided at the ends
+        hi, lo = jnp.minimum(i + 1, n - 1), jnp.maximum(i - 1, 0)
+        return (at(hi) - at(lo)) / (hi - lo).astype(samples.dtype)
+
+    a, b = at(i0), at(i0 + 1)
+    slope = central(i0) + frac * (central(i0 + 1) - central(i0))
+    return a + frac * (b - a), jnp.where(inside, slope, jnp.zeros_like(slope))

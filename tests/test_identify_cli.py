@@ -358,11 +358,6 @@ def _replay_error(emps, overrides=None):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="replay.toml keeps the scenario's initial.state (the linear axis's [0, 0.1257]), not "
-    "the fit's (the record's first output, at rest): its first samples are off by 1.6 mm",
-)
 def test_emps_replay_follows_the_record(emps):
     rmse, tracking, _ = _replay_error(emps)
     fit_rmse = emps["json"]["identified"]["fit"]["rmse"]
