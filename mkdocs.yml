@@ -6,6 +6,7 @@ exclude_docs: |
   hooks/
   regenerate.py
   examples/
+  identify/
 theme:
   name: material
   features:
@@ -56,6 +57,7 @@ nav:
   - Monte Carlo: montecarlo.md
   - Tuning and co-design: tuning.md
   - Which estimator? (compare): compare.md
+  - Identification from a record: identify.md
   - Export to the controller: export.md
   - Performance: performance.md
   - Errors and exit codes: errors.md
@@ -68,6 +70,7 @@ nav:
       - jaxftc.nlga: api/nlga.md
       - jaxftc.lqr: api/lqr.md
       - jaxftc.scenario: api/scenario.md
+      - jaxftc.records: api/records.md
       - jaxftc.distribution: api/distribution.md
       - jaxftc.rollout: api/rollout.md
       - jaxftc.names: api/names.md
@@ -77,6 +80,7 @@ nav:
       - jaxftc.metrics: api/metrics.md
       - montecarlo: api/montecarlo.md
       - tuning: api/tuning.md
+      - identification: api/identification.md
   - Changelog: changelog.md
 validation:
   anchors: warn

@@ -214,6 +214,7 @@ class Identified:
         if self.fit is not None:
             out["fit"].update(
                 iterations=self.fit.iterations,
+                step_time_s=_num(self.fit.step_time),
                 converged=self.fit.converged,
                 interrupted=self.fit.interrupted,
                 hac_lags=self.fit.lags,

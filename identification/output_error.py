@@ -80,7 +80,8 @@ class Fit:
         history: ``(iteration, best rmse, best values)`` per iteration.
         residual: ``e`` at ``values``; ``simulated``: ``y_sim`` there; ``jacobian``: its
             derivative ``(N, p)`` with respect to the values.
-        wall_time: seconds of :func:`fit`, compile included.
+        wall_time: seconds of :func:`fit`, compile included; ``step_time``: the median
+            seconds of one solver step after the first (which compiles).
     """
 
     names: tuple[str, ...]
@@ -102,6 +103,7 @@ class Fit:
     simulated: np.ndarray = field(repr=False)
     jacobian: np.ndarray = field(repr=False, default=None)
     wall_time: float = 0.0
+    step_time: float = math.nan
 
     @property
     def std_errors(self) -> np.ndarray:
@@ -329,6 +331,7 @@ def fit_many(
     stalled = np.zeros(len(costs), int)
     interrupted = False
     iterations = 0
+    step_times: list[float] = []
     for iterations in range(1, max_steps + 1):
         try:
             if check_interrupt is not None:
@@ -337,8 +340,10 @@ def fit_many(
             interrupted = True
             iterations -= 1
             break
+        tic = time.perf_counter()
         new_zs, states, _ = step(zs, states, args)
         new_costs = np.asarray(cost(new_zs, args))
+        step_times.append(time.perf_counter() - tic)
         gain = (costs - new_costs) / np.maximum(costs, 1e-300)
         stalled = np.where(gain < rtol, stalled + 1, 0)
         converged = converged | np.asarray(states.terminate) | (stalled >= PATIENCE)
@@ -407,6 +412,7 @@ def fit_many(
                 simulated=simulated[r],
                 jacobian=jac,
                 wall_time=wall,
+                step_time=float(np.median(step_times[1:])) if len(step_times) > 1 else math.nan,
             )
         )
     return out
