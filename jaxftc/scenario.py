@@ -401,11 +401,15 @@ class Scenario:
 
     def inactive_keys(self) -> dict[str, str]:
         """Keys whose value has no effect in this scenario, with the reason (``to_toml``
-        marks them): the LQR weights when ``controller.gain`` is set."""
+        marks them): the LQR weights when ``controller.gain`` is set, a record the loop does not
+        follow."""
         out = {}
         if self.controller.gain is not None:
             for key in ("state_weight", "input_weight"):
                 out[f"controller.{key}"] = "controller.gain is set, no LQR design uses it"
+        follows = "recorded" in (self.reference.kind, self.controller.input)
+        if self.record.file is not None and not follows:
+            out["record.file"] = "the loop follows it with reference.kind = 'recorded'"
         return out
 
     def to_toml(self, comments: bool = True) -> str:
