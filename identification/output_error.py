@@ -54,9 +54,10 @@ BOOTSTRAP = 32
 """Default replicates of the parametric bootstrap of the standard errors."""
 BOOTSTRAP_SEED = 7919
 """Offset of the bootstrap's seeds from the fit's seed (its noise differs from any record's)."""
-PATIENCE = 12
-"""Steps without a relative cost decrease of ``rtol`` after which a start has stalled (a start
-whose trust region shrinks a few times before its first accepted step has not)."""
+PATIENCE = 4
+"""Steps without a relative cost decrease of ``rtol``, after a first one that had it, after
+which a start has converged (the steps a trust region takes to shrink before its first
+accepted step do not count)."""
 
 
 @dataclass(frozen=True)
@@ -266,7 +267,8 @@ def fit_many(
         seed: seed of the random starts.
         rtol: a start has converged when an accepted step changed its coordinates and its
             residuals by less than ``rtol`` of themselves (optimistix's Cauchy criterion), or
-            :data:`PATIENCE` steps in a row lowered its cost by less than ``rtol`` of itself.
+            :data:`PATIENCE` steps in a row lowered its cost by less than ``rtol`` of itself
+            after one that lowered it by more.
         noise: ``(state_std, disturbance_std)`` of the recorded loop (the scenario's), for
             the parametric bootstrap (:func:`bootstrap_covariance`); ``None`` or zero: none.
         bootstrap: replicates of the parametric bootstrap (0: the sandwich is reported).
@@ -329,6 +331,7 @@ def fit_many(
     ]
     converged = np.zeros(len(costs), bool)
     stalled = np.zeros(len(costs), int)
+    improved = np.zeros(len(costs), bool)
     interrupted = False
     iterations = 0
     step_times: list[float] = []
@@ -345,8 +348,9 @@ def fit_many(
         new_costs = np.asarray(cost(new_zs, args))
         step_times.append(time.perf_counter() - tic)
         gain = (costs - new_costs) / np.maximum(costs, 1e-300)
+        improved = improved | (gain >= rtol)
         stalled = np.where(gain < rtol, stalled + 1, 0)
-        converged = converged | np.asarray(states.terminate) | (stalled >= PATIENCE)
+        converged = converged | np.asarray(states.terminate) | (improved & (stalled >= PATIENCE))
         zs, costs = new_zs, new_costs
         best = best_rows()
         errors = rmse_of(best)
