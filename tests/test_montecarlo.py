@@ -359,12 +359,16 @@ def test_python_dash_m_and_jaxftc_entry_point_exit_2(tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1
 
 
+JAX_CACHE = ("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE")
+
+
 @pytest.mark.slow
 def test_compiled_programs_are_kept_for_the_next_run(tmp_path):
     """The persistent compilation cache: the first run writes its programs (the first process
     only), a second run of the same configuration reads them and gives the same runs."""
     cache = tmp_path / "cache"
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # A user's environment: none of the test session's JAX cache settings (conftest).
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS" and not k.startswith(JAX_CACHE)}
     env["JAXFTC_COMPILATION_CACHE"] = str(cache)
     cmd = [sys.executable, "-m", "montecarlo", "--runs", "4", "--chunk-size", "2", "--no-progress"]
     cmd += SHORT
