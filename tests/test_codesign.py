@@ -64,10 +64,11 @@ def test_gain_derivatives_match_finite_differences(name):
         return loop.replace(**leaves).redesign().params.gain
 
     h = 1e-6
-    dk_dr = jax.jacfwd(lambda r: gain(input_weight=r))(p.input_weight)
+    # Jitted: op by op, the Riccati solve's derivatives take six times as long.
+    dk_dr = jax.jit(jax.jacfwd(lambda r: gain(input_weight=r)))(p.input_weight)
     fd = _gain_fd(s, "controller.input_weight", h)
     np.testing.assert_allclose(dk_dr, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
-    dk_dq = jax.jacfwd(lambda q: gain(state_weight=q))(p.state_weight)
+    dk_dq = jax.jit(jax.jacfwd(lambda q: gain(state_weight=q)))(p.state_weight)
     # Each gain entry's difference carries rounding of about eps |K_i| / h (the two solves);
     # where the derivative is an exact zero (K_0 ignores Q_j) that is all fd holds (4e-10 on
     # one machine, 0 on another), so the tolerance is per entry, with a margin of 16.
@@ -82,7 +83,7 @@ def test_gain_derivatives_match_finite_differences(name):
     def by_nominal(v):
         return gain(nominal=p.nominal._replace(**{key: v}))
 
-    dk_dm = jax.jacfwd(by_nominal)(getattr(p.nominal, key))
+    dk_dm = jax.jit(jax.jacfwd(by_nominal))(getattr(p.nominal, key))
     fd = _gain_fd(s, f"nominal.{key}", h)
     np.testing.assert_allclose(dk_dm, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
 
