@@ -6,11 +6,18 @@ others instead of compiled again. The directory is new for each session (made by
 pytest was started in, removed when it ends), so a run never reads an earlier run's programs.
 A cached program is the compiled executable itself: loading it changes no number. The
 documentation's and examples' runs build a user's environment without these variables.
+
+The workers take tests one by one (``--dist loadgroup``), except a module's tests that share a
+module-scoped fixture (one command run that several tests read), which stay together on one
+worker; the end-to-end tests (``slow``) are handed out first, so that the quick ones fill in at
+the end and the two workers finish together.
 """
 
 import os
 import shutil
 import tempfile
+
+import pytest
 
 SESSION_CACHE = "JAXFTC_TEST_SESSION_CACHE"
 """Environment variable: the session's compilation cache directory (set by the first process)."""
@@ -47,3 +54,23 @@ jax.config.update("jax_compilation_cache_max_size", 8 * 2**30)
 def pytest_unconfigure(config):
     if _OWNED is not None:
         shutil.rmtree(_OWNED, ignore_errors=True)
+
+
+def _shares_a_module_fixture(item) -> bool:
+    """Whether ``item`` reads a fixture its own module defines at module scope."""
+    module = item.nodeid.split("::", 1)[0]
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    for name in item.fixturenames:
+        for fixture in info.name2fixturedefs.get(name, ()):
+            if fixture.scope != "function" and fixture.baseid == module:
+                return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if _shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

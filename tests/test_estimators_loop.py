@@ -86,6 +86,7 @@ def test_loop_estimate_is_the_estimator_on_the_recorded_channel(batch):
         np.testing.assert_allclose(traj.estimate[j], np.asarray(alone), atol=1e-9 * scale)
 
 
+@pytest.mark.slow
 def test_nlga_loop_is_untouched_by_the_rivals():
     """Compiling the rivals in does not change the NLGA (or model) loop: same metrics, bit for
     bit, with and without them; a scenario with compensator.kind = nlga compiles none in."""
@@ -142,6 +143,7 @@ def test_derived_default_gains_follow_their_rules(name):
     assert given["kalman"]["output_noise"] == 2.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "kind, gain", [("eso", "observer_bandwidth"), ("kalman", "friction_intensity")]
 )
@@ -200,6 +202,7 @@ def test_scenario_sections_of_the_estimators():
     assert s2.kalman.friction_intensity is None
 
 
+@pytest.mark.slow
 def test_monte_carlo_compares_the_rivals_with_common_random_numbers():
     """montecarlo.compensators picks the kinds run on every sampled scenario: the nlga column
     of a Monte Carlo of (nlga, eso, kalman) equals the nlga column of the default four-kind

@@ -13,7 +13,7 @@ def _reference(key, k, n):
     return jax.random.normal(jax.random.fold_in(key, k), (n,), jnp.float32)
 
 
-@pytest.mark.parametrize("n", [1, 5, 8])
+@pytest.mark.parametrize("n", [1, *(pytest.param(n, marks=pytest.mark.slow) for n in (5, 8))])
 def test_step_normals_are_bit_identical_to_jax_random(n):
     keys = jax.random.split(jax.random.key(123), 32)
     assert noise.fast_path_available(keys[0])
@@ -51,6 +51,7 @@ def test_other_key_implementations_fall_back_to_jax_random():
     np.testing.assert_array_equal(np.asarray(got), np.asarray(_reference(key, jnp.uint32(3), 5)))
 
 
+@pytest.mark.slow
 def test_rollout_noise_is_the_documented_jax_random_expression():
     """The per-step stream is normal(fold_in(key, k), (5,)) scaled by the configured stds."""
     loop = jaxftc.build(

@@ -119,6 +119,7 @@ def test_no_correlation_between_the_words_of_a_sample(sample):
     assert np.all(np.abs(c2) < Z / np.sqrt(m))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keys", ["seeds", "split"])
 def test_neighbouring_keys_are_independent(keys):
     """Runs of consecutive seeds (key_data (0, s) and (0, s + 1)) or of consecutive split keys:
@@ -204,6 +205,7 @@ def _noise_loop(duration, dtype=None):
     ).with_config(noise_stream="counter")
 
 
+@pytest.mark.slow
 def test_rollout_noise_is_the_counter_stream_with_the_configured_std():
     """measured - true state = draw * std per state, disturbance = draw * its std (float64 run
     of float32 draws), the same for any horizon and batch; its std is the configured one."""

@@ -84,10 +84,11 @@ def test_polynomial_sin_cos_matches_numpy(dtype, atol):
     """The rollout's one-reduction sin/cos against libm, far beyond the angles it meets."""
     x = np.concatenate([np.linspace(-7.0, 7.0, 20001), np.linspace(-1e3, 1e3, 20001)])
     x = x.astype(dtype)
-    s, c = plant.sin_cos(jnp.asarray(x))
+    # Jitted, as the rollout runs it (op by op it compiles each of its operations in turn).
+    s, c = jax.jit(plant.sin_cos)(jnp.asarray(x))
     assert s.dtype == dtype
     ref = x.astype(np.float64)
     np.testing.assert_allclose(np.asarray(s, np.float64), np.sin(ref), rtol=0, atol=atol)
     np.testing.assert_allclose(np.asarray(c, np.float64), np.cos(ref), rtol=0, atol=atol)
-    ds = jax.vmap(jax.grad(lambda v: plant.sin_cos(v)[0]))(jnp.asarray(x[:50]))
+    ds = jax.jit(jax.vmap(jax.grad(lambda v: plant.sin_cos(v)[0])))(jnp.asarray(x[:50]))
     np.testing.assert_allclose(np.asarray(ds, np.float64), np.cos(ref[:50]), rtol=0, atol=atol)

@@ -106,6 +106,7 @@ def test_two_mass_linearisation_and_lqr_against_scipy():
     np.testing.assert_allclose(np.asarray(loop.params.gain), np.ravel(k_ref), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_linear_axis_uses_the_published_cascade_and_its_saturation():
     s = jaxftc.default_scenario("linear_axis")
     np.testing.assert_allclose(s.controller.gain, ref.linear_axis_gain(), rtol=1e-12)
@@ -196,6 +197,7 @@ def test_forty_second_sanity_loop_matches_the_reference(name):
     assert tr["none"] > tr["nlga"] and tr["none"] > tr["model"] and tr["oracle"] < tr["nlga"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["two_mass", "linear_axis"])
 def test_nlga_compensation_lowers_tracking_error_with_noise(name):
     """The default scenario as `jaxftc simulate` runs it (noise, 40 s, switch-on at 20 s)."""

@@ -15,6 +15,7 @@ from tuning.cli import main as tune_main
 NEW = ("two_mass", "linear_axis")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NEW)
 def test_monte_carlo_on_the_plant(name, tmp_path, capsys):
     out = tmp_path / "mc"
@@ -35,6 +36,7 @@ def test_monte_carlo_on_the_plant(name, tmp_path, capsys):
         assert (out / png).stat().st_size > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NEW)
 def test_tuning_on_the_plant(name, tmp_path, capsys):
     out = tmp_path / "tune"

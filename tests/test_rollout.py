@@ -159,6 +159,7 @@ def test_the_closed_form_rates_change_no_number(short_loop):
     assert float(jnp.max(jnp.abs(closed[0].friction_estimate))) > 0.1  # the filter ran
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("smoothing", [0.0, 1e-3])
 def test_static_smoothing_choice_changes_no_number(smoothing):
     """build fixes sign/tanh statically (``smooth_friction``); deciding by the traced
@@ -212,6 +213,7 @@ def test_gradient_in_beta_lambda_equals_central_differences():
     assert np.all(np.abs(grad) > 0)
 
 
+@pytest.mark.slow
 def test_gradient_with_respect_to_physical_parameters_and_remat():
     s = jaxftc.Scenario().with_overrides({**SHORT, "friction.smoothing": 1e-3})
     loop = jaxftc.build(s)
@@ -298,6 +300,7 @@ def test_sampled_loop_converges_to_the_continuous_time_loop():
     assert errors[-1] < 2e-2, errors
 
 
+@pytest.mark.slow
 def test_float32_and_float64_agree():
     s = jaxftc.Scenario().with_overrides(SHORT)
     m64 = jax.jit(jaxftc.rollout_metrics)(jaxftc.build(s, jnp.float64), jax.random.key(5))
@@ -322,6 +325,7 @@ def test_diverging_run_is_frozen_and_flagged():
     np.testing.assert_array_equal(traj.state[-1], traj.state[-2])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stream", ["counter", "per_step", "block"])
 def test_the_kept_estimate_error_is_the_decimated_trajectory(short_loop, stream):
     """rollout_estimate_error (samples kept in the scan's carry, one written per step) against

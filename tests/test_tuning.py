@@ -230,6 +230,7 @@ def short():
     return s, jaxftc.build(s)
 
 
+@pytest.mark.slow
 def test_objective_matches_trajectories_reduced_in_numpy(short):
     s, loop = short
     dist = Distribution()
@@ -256,6 +257,7 @@ def test_objective_matches_trajectories_reduced_in_numpy(short):
     assert float(j) == pytest.approx(want, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_common_random_numbers(short):
     s, loop = short
     dist = Distribution()
@@ -271,6 +273,7 @@ def test_common_random_numbers(short):
     assert float(j3) != float(j1)
 
 
+@pytest.mark.slow
 def test_gradient_of_the_full_objective_equals_central_differences():
     """float64, smooth friction, the default distribution, two runs of 3 s (through the
     switch-on at 1.5 s): AD through rollout + sampling vs central differences in log space."""
@@ -381,6 +384,7 @@ def test_grid_search_is_brute_force_on_log_spaced_axes():
     assert g.best_loss == brute.min()
 
 
+@pytest.mark.slow
 def test_tune_ends_on_the_best_point_it_evaluated(tmp_path):
     """A step budget that stops the optimiser far from the optimum: the grid's best point has
     a lower training objective, so it is the result (tuned.json, tuned.toml), and the
