@@ -13,6 +13,7 @@ worker; the end-to-end tests (``slow``) are handed out first, so that the quick 
 the end and the two workers finish together.
 """
 
+import atexit
 import os
 import shutil
 import tempfile
@@ -22,10 +23,11 @@ import pytest
 SESSION_CACHE = "JAXFTC_TEST_SESSION_CACHE"
 """Environment variable: the session's compilation cache directory (set by the first process)."""
 
-_OWNED = None  # the directory this process made (and removes at the end)
-if "PYTEST_XDIST_WORKER" not in os.environ:
+if "PYTEST_XDIST_WORKER" not in os.environ:  # the process pytest was started in
     _OWNED = tempfile.mkdtemp(prefix="jaxftc-test-xla-")
     os.environ[SESSION_CACHE] = _OWNED
+    # At exit, not in pytest_unconfigure: a usage error ends pytest without unconfiguring.
+    atexit.register(shutil.rmtree, _OWNED, ignore_errors=True)
 _cache = os.environ[SESSION_CACHE]
 os.environ.update(
     {
@@ -49,11 +51,6 @@ jax.config.update("jax_compilation_cache_dir", _cache)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update("jax_compilation_cache_max_size", 8 * 2**30)
-
-
-def pytest_unconfigure(config):
-    if _OWNED is not None:
-        shutil.rmtree(_OWNED, ignore_errors=True)
 
 
 def _shares_a_module_fixture(item) -> bool:
