@@ -374,8 +374,14 @@ def fit_many(
     def simulate(v):
         return simulated_output(loop, params, v, key)
 
-    simulated = np.asarray(jax.jit(jax.vmap(simulate))(vals), np.float64)
-    jacobians = np.asarray(jax.jit(jax.vmap(jax.jacfwd(simulate)))(vals), np.float64)
+    def value_and_jacobian(v):  # one forward pass: the output and its p tangents
+        eye = jnp.eye(v.shape[0], dtype=v.dtype)
+        y, tangents = jax.vmap(lambda t: jax.jvp(simulate, (v,), (t,)), out_axes=(None, 0))(eye)
+        return y, tangents.T
+
+    simulated, jacobians = jax.jit(jax.vmap(value_and_jacobian))(vals)
+    simulated = np.asarray(simulated, np.float64)
+    jacobians = np.asarray(jacobians, np.float64)
     boot = None
     if bootstrap and noise is not None and (np.any(np.asarray(noise[0]) > 0) or noise[1] > 0):
         boot = bootstrap_covariance(
