@@ -70,10 +70,10 @@ __all__ = [
 def default_params(scenario: Scenario) -> list[str]:
     """The parameters fitted by default: every parameter of the plant, the static coefficients
     of its friction model and the friction offset."""
-    from tuning.parameters import _FRICTION_USES
+    from tuning.parameters import FRICTION_USES
 
     plant = [f"plant.{q.name}" for q in scenario.plant_model.parameters]
-    uses = [u for u in _FRICTION_USES[scenario.friction.model] if not u.startswith("lugre")]
+    uses = [u for u in FRICTION_USES[scenario.friction.model] if not u.startswith("lugre")]
     return [*plant, *(f"friction.{u}" for u in uses), "friction.offset"]
 
 
@@ -374,7 +374,7 @@ def identify(
         values, errors, corr = fit.values, fit.std_errors, fit.correlation
         settings.update(starts=starts, max_steps=max_steps, bootstrap=bootstrap)
         smoothing_used = fit_s.friction.smoothing
-    identified = identified_scenario(scenario, pset.names, values)
+    identified = identified_scenario(scenario, pset, values)
     rmse, rel, simulated = _output_error(identified, record, dtype)
     validation = None
     if validate is not None:
@@ -419,19 +419,12 @@ def _from_idim(result, names):
     )
 
 
-def identified_scenario(scenario: Scenario, names, values) -> Scenario:
-    """``scenario`` with the identified values; a plant parameter is written to ``nominal.*``
+def identified_scenario(scenario: Scenario, params, values) -> Scenario:
+    """``scenario`` with the identified ``values`` of ``params`` (a
+    :class:`tuning.parameters.ParameterSet`); a plant parameter is written to ``nominal.*``
     too (the estimators' and the LQR design's model of the plant is the identified plant)."""
-    overrides: dict[str, object] = {}
-    n = scenario.plant_model.n_states
-    for name, v in zip(names, values, strict=True):
-        v = float(v)
-        if name.startswith("initial.state["):
-            state = overrides.get("initial.state") or list(scenario.initial.state)
-            state[int(name[len("initial.state[") : -1])] = v
-            overrides["initial.state"] = state[:n]
-            continue
-        overrides[name] = v
+    overrides = params.scenario_overrides(scenario, values)
+    for name, v in list(overrides.items()):
         if name.startswith("plant."):
             overrides["nominal." + name.split(".", 1)[1]] = v
     return scenario.with_overrides(overrides)

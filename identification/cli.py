@@ -37,6 +37,7 @@ from jaxftc.cli.commandline import (
     enable_dtype,
     input_file,
     output_directory,
+    parse_bounds,
     run,
 )
 from jaxftc.fields import ScenarioError
@@ -193,20 +194,6 @@ def emps_loop(meta: dict) -> list[str]:
     ]
 
 
-def _bounds(texts) -> dict:
-    out = {}
-    for text in texts:
-        name, sep, pair = text.partition("=")
-        parts = pair.split(",")
-        try:
-            if not sep or len(parts) != 2:
-                raise ValueError
-            out[name.strip()] = (float(parts[0]), float(parts[1]))
-        except ValueError:
-            raise ScenarioError(f"--bound {text!r}: must look like NAME=LOW,HIGH") from None
-    return out
-
-
 def cmd_identify(args) -> int:
     import dataclasses
 
@@ -224,7 +211,7 @@ def cmd_identify(args) -> int:
         params = [p.strip() for p in args.params.split(",") if p.strip()]
         if not params:
             raise ScenarioError(f"--params {args.params!r}: name at least one parameter")
-    bounds = _bounds(args.bound)
+    bounds = parse_bounds(args.bound)
     enable_dtype(scenario.simulation.dtype)
 
     import identification

@@ -345,7 +345,8 @@ def fit_many(
             break
         tic = time.perf_counter()
         new_zs, states, _ = step(zs, states, args)
-        new_costs = np.asarray(cost(new_zs, args))
+        # The solver keeps the residuals of the point it returns: no second rollout per step.
+        new_costs = np.sum(np.asarray(states.f_info.residual, np.float64) ** 2, axis=1)
         step_times.append(time.perf_counter() - tic)
         gain = (costs - new_costs) / np.maximum(costs, 1e-300)
         improved = improved | (gain >= rtol)

@@ -206,17 +206,9 @@ def _file_state(path: str) -> tuple:
 
 @functools.lru_cache(maxsize=8)
 def _load_record(section: Record, mtime, size):
-    return _records.load(
-        section.file,
-        format=section.format,
-        time=section.time,
-        output=section.output,
-        input=section.input,
-        reference=section.reference,
-        input_gain=section.input_gain,
-        start=section.start,
-        stop=section.stop,
-    )
+    # The section's keys are jaxftc.records.load's keyword arguments.
+    options = dataclasses.asdict(section)
+    return _records.load(options.pop("file"), **options)
 
 
 @dataclass(frozen=True)

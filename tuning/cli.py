@@ -31,6 +31,7 @@ from jaxftc.cli.commandline import (
     enable_dtype,
     load_scenario_args,
     output_directory,
+    parse_bounds,
     run,
     toml_table,
     tool_sections,
@@ -146,16 +147,7 @@ def _option_table(args) -> dict:
     table.update({k: v for k, v in simple.items() if v is not None})
     if args.no_distribution:
         table["distribution"] = False
-    bounds = {}
-    for text in args.bound:
-        name, sep, pair = text.partition("=")
-        parts = pair.split(",")
-        try:
-            if not sep or len(parts) != 2:
-                raise ValueError
-            bounds[name.strip()] = [float(parts[0]), float(parts[1])]
-        except ValueError:
-            raise ScenarioError(f"--bound {text!r}: must look like NAME=LOW,HIGH") from None
+    bounds = parse_bounds(args.bound)
     if bounds:
         table["bounds"] = bounds
     return table

@@ -73,7 +73,7 @@ def tunable(scenario: Scenario | None = None) -> dict[str, name_table.Name]:
     return dict(sorted(out.items(), key=lambda kv: _rank(rank, kv[1].section)))
 
 
-_FRICTION_USES = {
+FRICTION_USES = {
     "none": (),
     "coulomb_viscous": ("coulomb", "viscous"),
     "stribeck": ("coulomb", "static", "viscous", "stribeck_velocity"),
@@ -93,7 +93,7 @@ def identifiable(scenario: Scenario) -> dict[str, name_table.Name]:
     """The names a recorded run can inform (:mod:`identification`): the plant's parameters,
     the coefficients its friction model reads, the friction offset and the initial state;
     entries of the name table, as :func:`tunable` gives them."""
-    uses = _FRICTION_USES[scenario.friction.model]
+    uses = FRICTION_USES[scenario.friction.model]
     out = {}
     for key, entry in name_table.table(scenario.plant_model).items():
         section, _, field = key.partition(".")
@@ -115,7 +115,7 @@ def _not_identifiable(name: str, scenario: Scenario) -> str | None:
     if section == "friction":
         return (
             f"is not read by friction.model = {scenario.friction.model!r} (it reads "
-            f"{', '.join(_FRICTION_USES[scenario.friction.model]) or 'nothing'})"
+            f"{', '.join(FRICTION_USES[scenario.friction.model]) or 'nothing'})"
         )
     if section == "nominal":
         return "sets the model of the estimators and the LQR design, not the recorded plant"

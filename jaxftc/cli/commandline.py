@@ -467,6 +467,22 @@ def toml_table(section: str, table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def parse_bounds(texts, option: str = "--bound") -> dict[str, list[float]]:
+    """``{name: [low, high]}`` from repeated ``NAME=LOW,HIGH`` options (the values' rules are
+    the tool's to check)."""
+    bounds = {}
+    for text in texts:
+        name, sep, pair = text.partition("=")
+        parts = pair.split(",")
+        try:
+            if not sep or len(parts) != 2:
+                raise ValueError
+            bounds[name.strip()] = [float(parts[0]), float(parts[1])]
+        except ValueError:
+            raise ScenarioError(f"{option} {text!r}: must look like NAME=LOW,HIGH") from None
+    return bounds
+
+
 def run(func, args, final: bool = False) -> int:
     """Call ``func(args)``, turning input errors (a bad value, or a plant whose output is not
     decoupled: :class:`~jaxftc.nlga.DesignError`) into one line on stderr and exit code 2, and
