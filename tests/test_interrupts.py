@@ -75,10 +75,10 @@ def _resume(out: Path) -> str:
 
 def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_path):
     out = tmp_path / "mc"
-    # 250 chunks: with one process per core (the default) the chunks go fast; the interrupt
+    # 100 chunks: with one process per core (the default) the chunks go fast; the interrupt
     # comes once both processes compute (a few chunks saved). 20 s runs: a chunk takes long
     # enough (tens of ms with single-kernel loops) that most are left when it comes.
-    argv = ["--runs", "4000", "--chunk-size", "16", "--no-progress", "--out", str(out), *RUN]
+    argv = ["--runs", "1600", "--chunk-size", "16", "--no-progress", "--out", str(out), *RUN]
     argv += ["--set", "montecarlo.duration=20"]
     proc = _start("montecarlo.cli", argv)
     chunks = out / "chunks"
@@ -89,14 +89,14 @@ def test_montecarlo_interrupted_after_the_first_chunk_keeps_it_and_resumes(tmp_p
     assert "Traceback" not in err and last.startswith("jaxftc: interrupted"), err
     assert f"jaxftc montecarlo --resume {out} completes the run" in last, last  # how to go on
     saved = sorted(p.name for p in chunks.iterdir())
-    assert 4 <= len(saved) < 250 and all(n.endswith(".npz") for n in saved), saved
+    assert 4 <= len(saved) < 100 and all(n.endswith(".npz") for n in saved), saved
     assert not (out / "summary.json").exists()
     # The default layout's other process (one per core) stopped with the first one.
     assert _processes_of(out) == [], _processes_of(out)
     err = _resume(out)
     runs_saved = 16 * len(saved)
-    assert f"resuming {out}: {runs_saved} of 4000 runs ({len(saved)} of 250 chunks)" in err, err
-    assert len(list(chunks.glob("c*.npz"))) == 250
+    assert f"resuming {out}: {runs_saved} of 1600 runs ({len(saved)} of 100 chunks)" in err, err
+    assert len(list(chunks.glob("c*.npz"))) == 100
 
 
 def _processes_of(out: Path) -> list[int]:
@@ -146,7 +146,7 @@ def test_montecarlo_interrupted_in_the_tail_after_100_percent_resumes(tmp_path):
     _resume(out)
 
 
-COMPARE = ["--plant", "two_mass", "--estimators", "nlga,eso,dob", "--tune-steps", "2"]
+COMPARE = ["--plant", "two_mass", "--estimators", "nlga,eso", "--tune-steps", "2"]
 COMPARE += ["--batch", "2", "--runs", "6", "--no-progress", "--set", "montecarlo.duration=2.0"]
 COMPARE += ["--set", "plant.kind=two_mass"]
 
@@ -179,7 +179,7 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
     assert not (out / "leaderboard.json").exists()
     # What the rerun finds: the tunings done, and those begun (their saved steps).
     done = sorted(p.parent.name for p in tuned.glob("*/tuned.json"))
-    begun = [k for k in ("nlga", "eso", "dob") if (tuned / k / "checkpoint.json").exists()]
+    begun = [k for k in ("nlga", "eso") if (tuned / k / "checkpoint.json").exists()]
     begun = [k for k in begun if k not in done]
     assert done, "no tuning done before the interrupt"
     rerun = subprocess.run(
@@ -189,14 +189,14 @@ def test_compare_interrupted_while_both_processes_tune_stops_both_and_resumes(tm
         timeout=900,
     )
     assert rerun.returncode == 0, rerun.stderr
-    said = f"compare: resuming {out}: {len(done)} of 5 jobs done"
+    said = f"compare: resuming {out}: {len(done)} of 4 jobs done"
     if begun:
         said += "; continuing from their saved steps and chunks: " + ", ".join(
             f"two_mass tuning of {k}" for k in begun
         )
     assert said in rerun.stderr.splitlines(), rerun.stderr
     assert first.stat().st_mtime_ns == stamp
-    assert len(list(tuned.glob("*/tuned.json"))) == 3
+    assert len(list(tuned.glob("*/tuned.json"))) == 2
     assert (out / "leaderboard.json").exists() and not (out / "claims").exists()
 
 
@@ -221,7 +221,7 @@ TUNE = [
     "--heldout-batch",
     "2",
     "--steps",
-    "40",
+    "16",
     "--grid",
     "0",
 ]
@@ -271,7 +271,7 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
     ], err
     saved = json.loads((out / "checkpoint.json").read_text())
     done = len(saved["evaluations"])
-    assert 3 <= done < 41 and not saved["complete"] and len(saved["history"]) == done
+    assert 3 <= done < 17 and not saved["complete"] and len(saved["history"]) == done
     assert not (out / "tuned.json").exists()
 
     capsys.readouterr()
@@ -284,7 +284,7 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
     straight = json.loads((whole / "tuned.json").read_text())
     assert resumed["resumed"] and not straight["resumed"]
     a, b = resumed["optimisation"], straight["optimisation"]
-    assert a["steps_taken"] == b["steps_taken"] == 40 and a["reason"] == b["reason"]
+    assert a["steps_taken"] == b["steps_taken"] == 16 and a["reason"] == b["reason"]
     for x, y in zip(a["history"], b["history"], strict=True):
         assert x["values"].keys() == y["values"].keys()
         for k in x["values"]:

@@ -389,11 +389,26 @@ def test_compiled_programs_are_kept_for_the_next_run(tmp_path):
     assert sorted(p.name for p in cache.iterdir()) == kept  # the second run added nothing
     a = (tmp_path / "first" / "runs.csv").read_text()
     assert a == (tmp_path / "second" / "runs.csv").read_text()
-    off = dict(env, JAXFTC_COMPILATION_CACHE="off")
-    proc = subprocess.run(
-        cmd + ["--out", str(tmp_path / "off")], env=off, cwd=ROOT, capture_output=True, timeout=300
-    )
-    assert proc.returncode == 0 and sorted(p.name for p in cache.iterdir()) == kept
+
+
+@pytest.mark.parametrize("value", ["off", "0", "", "no", "False"])
+def test_the_compilation_cache_switched_off_leaves_jax_alone(value, monkeypatch, tmp_path):
+    """``JAXFTC_COMPILATION_CACHE=off`` (or 0, empty, no, false): the command's cache step
+    returns nothing and changes none of JAX's cache settings, so a run compiles and keeps
+    nothing (the command calls this step before any computation)."""
+    from jaxftc.cli.commandline import compilation_cache_dir, enable_compilation_cache
+
+    names = ["jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs"]
+    names += ["jax_persistent_cache_min_entry_size_bytes"]
+    before = {n: getattr(jax.config, n) for n in names}
+    monkeypatch.setenv("JAXFTC_COMPILATION_CACHE", value)
+    monkeypatch.setenv("HOME", str(tmp_path))  # where a default cache would go
+    assert compilation_cache_dir() is None
+    assert enable_compilation_cache() is None and enable_compilation_cache(write=False) is None
+    assert {n: getattr(jax.config, n) for n in names} == before
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setenv("JAXFTC_COMPILATION_CACHE", str(tmp_path / "on"))
+    assert compilation_cache_dir() == tmp_path / "on"
 
 
 def test_wilson_and_quantile_intervals_against_closed_forms():
