@@ -237,3 +237,26 @@ def test_the_simulate_figure_shows_the_tracking_error_on_its_own_scale():
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_outputs_record_the_command_as_it_is_typed(tmp_path):
+    """The record's ``command`` is what a user types: the console script's name, not where it
+    is installed; ``python -m module`` for a module; a script by the name it was given. Each
+    form is run for real (the interpreter's own argv, not a made-up one)."""
+    show = "from jaxftc.cli.provenance import command_line; print(command_line())"
+    (tmp_path / "tool").mkdir()
+    (tmp_path / "tool" / "__main__.py").write_text(show)
+    (tmp_path / "script.py").write_text(show)
+    console = tmp_path / "bin" / "jaxftc-like"
+    console.parent.mkdir()
+    console.write_text(f"#!{sys.executable}\n{show}\n")  # as pip writes a console script
+    console.chmod(0o755)
+    forms = {
+        "python -m tool --out 'a b'": [sys.executable, "-m", "tool", "--out", "a b"],
+        "python script.py --runs 8": [sys.executable, "script.py", "--runs", "8"],
+        "jaxftc-like compare --out o": [str(console), "compare", "--out", "o"],
+    }
+    for typed, argv in forms.items():
+        done = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == typed

@@ -71,6 +71,29 @@ def machine() -> dict[str, Any]:
     }
 
 
+def command_line(argv: list[str] | None = None, orig_argv: list[str] | None = None) -> str:
+    """The command line as it is typed, shell-quoted: ``jaxftc compare --out o``, not the
+    console script's installed path; ``python -m montecarlo --runs 8`` for a module run;
+    a script as it was named (``python docs/examples/own_plant.py``).
+
+    Args:
+        argv: the script's arguments (default ``sys.argv``).
+        orig_argv: the interpreter's (default ``sys.orig_argv``), which shows ``-m``.
+    """
+    argv = list(sys.argv if argv is None else argv)
+    orig = list(getattr(sys, "orig_argv", []) if orig_argv is None else orig_argv)
+    if not argv:
+        return ""
+    args = [shlex.quote(a) for a in argv[1:]]
+    start = len(orig) - len(argv)  # where the interpreter's list repeats argv[0]
+    if start >= 1 and orig[start - 1] == "-m" and orig[start + 1 :] == argv[1:]:
+        return " ".join(["python", "-m", shlex.quote(orig[start]), *args])
+    program = argv[0]
+    if program.endswith(".py") or program in ("-c", "-"):
+        return " ".join(["python", shlex.quote(program), *args])
+    return " ".join([shlex.quote(os.path.basename(program)), *args])  # a console script
+
+
 def record(scenario=None, seed=None, **extra) -> dict[str, Any]:
     """The record written next to every output.
 
@@ -82,11 +105,11 @@ def record(scenario=None, seed=None, **extra) -> dict[str, Any]:
 
     Returns:
         ``{"command", "created", "versions", "machine"}``, then ``scenario``, ``seed`` and
-        ``extra``: the command line (``sys.argv``, shell-quoted), the local time,
+        ``extra``: the command line as typed (:func:`command_line`), the local time,
         :func:`versions`, :func:`machine`.
     """
     out = {
-        "command": " ".join(shlex.quote(a) for a in sys.argv),
+        "command": command_line(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "versions": versions(),
         "machine": machine(),
