@@ -6,11 +6,12 @@ Run from the repository root::
     python docs/regenerate.py reproduce        # one part (see --list)
     python docs/regenerate.py --root /tmp/d    # write elsewhere than docs/, to compare
 
-Each part runs its commands, each into a fresh temporary directory, then copies only the files
-the documentation cites into ``ROOT/<target>`` (no trajectories, per-run CSVs, chunks or job
-files: the commands write those, the repository does not keep them) and re-encodes a figure
-over 200 KB with a 256-colour palette. ``ROOT/regenerated.json`` records, per part, the
-machine it ran on (CPU model, cores, Python, JAX), the date, the commands and the time taken.
+Each part runs its commands, each into a fresh folder under ``out/regenerate/``, then copies
+only the files the documentation cites into ``ROOT/<target>`` (no trajectories, per-run CSVs,
+chunks or job files: the commands write those, the repository does not keep them) and
+re-encodes a figure over 200 KB with a 256-colour palette. ``ROOT/regenerated.json``
+records, per part, the machine it ran on (CPU model, cores, Python, JAX), the date, the
+commands and the time taken.
 
 On the same machine, a rerun gives the same float64 numbers (``reproduce``, ``tune``, the
 co-design) up to the last digits; the float32 Monte Carlo and comparison are one realisation of
@@ -30,7 +31,6 @@ import platform
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -224,14 +224,20 @@ def keep(out: Path, target: Path, files: dict[str, str]) -> list[str]:
 def run_part(name: str, root: Path) -> dict:
     record = {"machine": machine(), "date": datetime.date.today().isoformat(), "commands": []}
     for command, target, files in PARTS[name]:
-        with tempfile.TemporaryDirectory(prefix=f"regenerate-{name}-") as tmp:
-            out = Path(tmp) / "out"
-            argv = [*command, "--out", str(out)]
-            print(f"{name}: {shown(argv[:-1])} DIR -> {root / target}", flush=True)
-            start = time.perf_counter()
+        # A fresh folder under the repository's ignored out/, named relative to the repository
+        # (the outputs record the command line as run: it reads the same on every machine).
+        relative = Path("out", "regenerate", target)
+        out = REPOSITORY / relative
+        shutil.rmtree(out, ignore_errors=True)
+        argv = [*command, "--out", relative.as_posix()]
+        print(f"{name}: {shown(argv[:-1])} DIR -> {root / target}", flush=True)
+        start = time.perf_counter()
+        try:
             subprocess.run(argv, cwd=REPOSITORY, check=True)
             seconds = time.perf_counter() - start
             kept = keep(out, root / target, files)
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
         record["commands"].append(
             {
                 "command": shown(command),
