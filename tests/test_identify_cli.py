@@ -163,7 +163,7 @@ def test_a_bad_record_is_one_line_naming_column_and_sample(tmp_path, capsys, bad
         (["--bound", "plant.mass=200,100"], ["identify.bounds.plant.mass", "[200.0, 100.0]"]),
         (
             ["--params", "plant.mass", "--bound", "friction.coulomb=1,30"],
-            ["identify.bounds.friction.coulomb", "not a fitted parameter", "plant.mass"],
+            ["identify.bounds.friction.coulomb = [1.0, 30.0]", "not a fitted", "plant.mass"],
         ),
         (["--bound", "plant.mass=1"], ["--bound 'plant.mass=1'", "NAME=LOW,HIGH"]),
         (["--bound", "plant.mass"], ["--bound 'plant.mass'", "NAME=LOW,HIGH"]),

@@ -100,7 +100,7 @@ def test_aliases_defaults_and_bounds():
         (["filter.beta"], {"filter.beta": (5.0, 5.0)}, "inverted"),
         (["filter.beta"], {"filter.beta": (0.0, 5.0)}, "low must be > 0"),
         (["filter.beta"], {"filter.beta": (1.0, float("inf"))}, "must be finite"),
-        (["filter.beta"], {"filter.lam": (1.0, 5.0)}, "not a tuned parameter"),
+        (["filter.beta"], {"filter.lam": (1.0, 5.0)}, r"lam = \[1.0, 5.0\]: not a tuned parameter"),
         (["filter.beta"], {"filter.beta": (1.0,)}, "must be"),
     ],
 )

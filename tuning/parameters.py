@@ -361,7 +361,9 @@ def resolve(
         name = canonical(key, f"{section}.bounds.{key}", scenario, identify)
         if name not in canon:
             raise ScenarioError(
-                f"{section}.bounds.{key}: not a {'fitted' if identify else 'tuned'} parameter "
+                f"{section}.bounds.{key} = "
+                f"{list(pair) if isinstance(pair, (list, tuple)) else pair!r}: not a "
+                f"{'fitted' if identify else 'tuned'} parameter "
                 f"({'fitted' if identify else 'tuned'}: {', '.join(canon)})"
             )
         real = table[name].support == "real"
