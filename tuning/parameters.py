@@ -357,14 +357,14 @@ def resolve(
         if canon.count(n) > 1:
             raise ScenarioError(f"{field} = {list(names)!r}: {n!r} appears twice")
     given = {}
+    chosen = "fitted" if identify else "tuned"
     for key, pair in (bounds or {}).items():
         name = canonical(key, f"{section}.bounds.{key}", scenario, identify)
         if name not in canon:
+            shown = list(pair) if isinstance(pair, (list, tuple)) else pair
             raise ScenarioError(
-                f"{section}.bounds.{key} = "
-                f"{list(pair) if isinstance(pair, (list, tuple)) else pair!r}: not a "
-                f"{'fitted' if identify else 'tuned'} parameter "
-                f"({'fitted' if identify else 'tuned'}: {', '.join(canon)})"
+                f"{section}.bounds.{key} = {shown!r}: not a {chosen} parameter "
+                f"({chosen}: {', '.join(canon)})"
             )
         real = table[name].support == "real"
         given[name] = _check_bounds(f"{section}.bounds.{key}", pair, positive=not real)

@@ -34,23 +34,29 @@ COMMAND_MODULES = frozenset(
 """The modules that ``python -m`` runs as one of jaxftc's commands."""
 
 
+def python_module() -> str | None:
+    """The module this process runs as ``python -m MODULE`` (read from the interpreter's own
+    arguments, ``sys.orig_argv``), or ``None`` for a script, ``-c`` or a console script."""
+    argv = iter(list(getattr(sys, "orig_argv", ()))[1:])
+    for a in argv:  # the interpreter's options, up to the module or script
+        if a == "-m":
+            return next(argv, None)
+        if a.startswith("-m"):
+            return a[2:]
+        if a in ("-X", "-W"):
+            next(argv, None)
+        elif not a.startswith("-") or a.startswith("-c"):
+            return None
+    return None
+
+
 def command_process() -> bool:
     """Whether this process is one of the command lines built on jaxftc (the ``jaxftc``
     console script, or ``python -m`` one of :data:`COMMAND_MODULES`), not a Python program
     that imports their modules."""
     if os.path.basename(sys.argv[0] if sys.argv else "") == "jaxftc":
         return True
-    argv = iter(list(getattr(sys, "orig_argv", ()))[1:])
-    for a in argv:  # the interpreter's options, up to the module or script
-        if a == "-m":
-            return next(argv, None) in COMMAND_MODULES
-        if a.startswith("-m"):
-            return a[2:] in COMMAND_MODULES
-        if a in ("-X", "-W"):
-            next(argv, None)
-        elif not a.startswith("-") or a.startswith("-c"):
-            return False
-    return False
+    return python_module() in COMMAND_MODULES
 
 
 def _interrupted_while_importing(signum, frame):

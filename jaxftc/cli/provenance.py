@@ -14,6 +14,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from .interrupts import python_module
+
 PACKAGES = (
     "jaxftc",
     "jax",
@@ -71,24 +73,18 @@ def machine() -> dict[str, Any]:
     }
 
 
-def command_line(argv: list[str] | None = None, orig_argv: list[str] | None = None) -> str:
-    """The command line as it is typed, shell-quoted: ``jaxftc compare --out o``, not the
-    console script's installed path; ``python -m montecarlo --runs 8`` for a module run;
-    a script as it was named (``python docs/examples/own_plant.py``).
-
-    Args:
-        argv: the script's arguments (default ``sys.argv``).
-        orig_argv: the interpreter's (default ``sys.orig_argv``), which shows ``-m``.
-    """
-    argv = list(sys.argv if argv is None else argv)
-    orig = list(getattr(sys, "orig_argv", []) if orig_argv is None else orig_argv)
-    if not argv:
+def command_line() -> str:
+    """This process's command line as it is typed, shell-quoted: ``jaxftc compare --out o``,
+    not the console script's installed path; ``python -m montecarlo --runs 8`` for a module
+    run (:func:`~jaxftc.cli.interrupts.python_module`); a script by the name it was given
+    (``python docs/examples/own_plant.py``)."""
+    if not sys.argv:
         return ""
-    args = [shlex.quote(a) for a in argv[1:]]
-    start = len(orig) - len(argv)  # where the interpreter's list repeats argv[0]
-    if start >= 1 and orig[start - 1] == "-m" and orig[start + 1 :] == argv[1:]:
-        return " ".join(["python", "-m", shlex.quote(orig[start]), *args])
-    program = argv[0]
+    args = [shlex.quote(a) for a in sys.argv[1:]]
+    module = python_module()
+    if module is not None:
+        return " ".join(["python", "-m", shlex.quote(module), *args])
+    program = sys.argv[0]
     if program.endswith(".py") or program in ("-c", "-"):
         return " ".join(["python", shlex.quote(program), *args])
     return " ".join([shlex.quote(os.path.basename(program)), *args])  # a console script
