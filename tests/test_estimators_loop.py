@@ -161,10 +161,10 @@ def test_gradient_through_the_loop_matches_finite_differences(kind, gain):
         return rollout_metrics(new, key).compensator_estimate_rmse ** 2
 
     z = jnp.log(getattr(loop.params.estimators[kind], gain))
-    g = float(jax.jit(jax.grad(loss))(z))
-    f = jax.jit(loss)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))  # one program: values and gradient
+    g = float(value_and_grad(z)[1])
     h = 1e-4
-    fd = (float(f(z + h)) - float(f(z - h))) / (2 * h)
+    fd = (float(value_and_grad(z + h)[0]) - float(value_and_grad(z - h)[0])) / (2 * h)
     assert g == pytest.approx(fd, rel=1e-5)
     assert abs(g) > 0
 

@@ -112,10 +112,10 @@ def test_grad_through_the_loop_matches_finite_differences(scenario):
         f = loop.params.filter._replace(forgetting_factor=beta)
         return jaxftc.rollout_metrics(loop.replace(filter=f), key).tracking_rmse
 
-    g = float(jax.jit(jax.grad(rmse))(12.0))
-    f = jax.jit(rmse)
+    value_and_grad = jax.jit(jax.value_and_grad(rmse))  # one program: values and gradient
+    g = float(value_and_grad(12.0)[1])
     h = 1e-4
-    fd = float((f(12.0 + h) - f(12.0 - h)) / (2 * h))
+    fd = float((value_and_grad(12.0 + h)[0] - value_and_grad(12.0 - h)[0]) / (2 * h))
     assert g != 0 and g == pytest.approx(fd, rel=1e-4)
 
 

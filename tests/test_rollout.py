@@ -96,8 +96,11 @@ def test_vmap_over_a_parameter_and_over_compensators(short_loop):
 
     betas = jnp.array([3.0, 12.0, 40.0])
     batched = jax.jit(jax.vmap(run))(betas)
+    single = jax.jit(jaxftc.rollout_metrics)  # the single run's program of the test above
     for b, value in zip(betas, batched, strict=True):
-        np.testing.assert_allclose(value, jax.jit(run)(b), rtol=1e-12)
+        f = short_loop.params.filter._replace(forgetting_factor=b)
+        one = single(short_loop.replace(filter=f), key).friction_estimate_rmse
+        np.testing.assert_allclose(value, one, rtol=1e-12)
 
     selectors = jnp.stack(
         [short_loop.with_compensator(k).params.compensator for k in ("none", "nlga", "oracle")]
@@ -205,10 +208,13 @@ def smooth_loss_setup():
 def test_gradient_in_beta_lambda_equals_central_differences():
     loss = smooth_loss_setup()
     x0 = jnp.log(jnp.array([12.0, 8.8]))
-    grad = np.asarray(jax.jit(jax.grad(loss))(x0))
-    f = jax.jit(loss)
+    # One program for both: the gradient at x0 and the loss's values at x0 +- h (its forward
+    # half), so the differences are of the very function that was differentiated.
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    grad = np.asarray(value_and_grad(x0)[1])
     h = 1e-5
-    fd = np.array([(f(x0 + h * e) - f(x0 - h * e)) / (2 * h) for e in np.eye(2)])
+    f = [[float(value_and_grad(x0 + s * h * e)[0]) for s in (1, -1)] for e in np.eye(2)]
+    fd = np.array([(up - down) / (2 * h) for up, down in f])
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
     assert np.all(np.abs(grad) > 0)
 
@@ -223,13 +229,12 @@ def test_gradient_with_respect_to_physical_parameters_and_remat():
         fr = loop.params.friction._replace(coulomb=coulomb)
         return jaxftc.rollout_metrics(loop.replace(friction=fr), key, remat=remat).tracking_rmse
 
-    g = jax.jit(jax.grad(loss), static_argnums=1)
-    g_plain, g_remat = g(0.25, False), g(0.25, True)
+    g = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    (_, g_plain), (_, g_remat) = g(0.25, False), g(0.25, True)
     np.testing.assert_allclose(g_plain, g_remat, rtol=1e-10)
-    f = jax.jit(loss, static_argnums=1)
-    h = 1e-5
+    h = 1e-5  # the values at 0.25 +- h from the same program (its forward half)
     np.testing.assert_allclose(
-        g_plain, (f(0.25 + h, False) - f(0.25 - h, False)) / (2 * h), rtol=1e-4
+        g_plain, (g(0.25 + h, False)[0] - g(0.25 - h, False)[0]) / (2 * h), rtol=1e-4
     )
 
 
