@@ -80,10 +80,10 @@ def test_filter_replayed_alone_reproduces_the_in_loop_estimates(short_loop, shor
 def test_vmap_over_keys_equals_single_runs(short_loop):
     keys = jax.random.split(jax.random.key(0), 3)
     batched = jax.jit(jax.vmap(jaxftc.rollout_metrics, (None, 0)))(short_loop, keys)
-    single = jax.jit(jaxftc.rollout_metrics)
+    single = jax.jit(jaxftc.rollout)  # the single run's program (short_run's)
     for i in range(3):
         np.testing.assert_allclose(
-            batched.tracking_rmse[i], single(short_loop, keys[i]).tracking_rmse, rtol=1e-12
+            batched.tracking_rmse[i], single(short_loop, keys[i])[1].tracking_rmse, rtol=1e-12
         )
 
 
@@ -96,10 +96,10 @@ def test_vmap_over_a_parameter_and_over_compensators(short_loop):
 
     betas = jnp.array([3.0, 12.0, 40.0])
     batched = jax.jit(jax.vmap(run))(betas)
-    single = jax.jit(jaxftc.rollout_metrics)  # the single run's program of the test above
+    single = jax.jit(jaxftc.rollout)  # the single run's program (short_run's)
     for b, value in zip(betas, batched, strict=True):
         f = short_loop.params.filter._replace(forgetting_factor=b)
-        one = single(short_loop.replace(filter=f), key).friction_estimate_rmse
+        one = single(short_loop.replace(filter=f), key)[1].friction_estimate_rmse
         np.testing.assert_allclose(value, one, rtol=1e-12)
 
     selectors = jnp.stack(
