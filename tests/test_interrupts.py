@@ -217,14 +217,16 @@ TUNE = [
     "--set",
     "tuning.gradient_tolerance=0",
     "--batch",
-    "2",
+    "4",
     "--heldout-batch",
-    "2",
+    "4",
     "--steps",
-    "16",
+    "40",
     "--grid",
     "0",
 ]
+"""A step takes a few ms: the interrupt sent once three are saved (looked for every 10 ms) comes
+well before the fortieth (with 16 steps of a batch of 2 the run could end before it came)."""
 
 
 def _evaluations(path: Path) -> int:
@@ -255,7 +257,7 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
                 proc.send_signal(signal.SIGINT)
                 sent.append(True)
                 return
-            time.sleep(0.05)
+            time.sleep(0.01)
 
     watcher = threading.Thread(target=interrupt_after_3_steps, daemon=True)
     watcher.start()
@@ -271,7 +273,7 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
     ], err
     saved = json.loads((out / "checkpoint.json").read_text())
     done = len(saved["evaluations"])
-    assert 3 <= done < 17 and not saved["complete"] and len(saved["history"]) == done
+    assert 3 <= done < 41 and not saved["complete"] and len(saved["history"]) == done
     assert not (out / "tuned.json").exists()
 
     capsys.readouterr()
@@ -284,7 +286,7 @@ def test_tune_interrupted_saves_a_checkpoint_and_resumes_to_the_uninterrupted_re
     straight = json.loads((whole / "tuned.json").read_text())
     assert resumed["resumed"] and not straight["resumed"]
     a, b = resumed["optimisation"], straight["optimisation"]
-    assert a["steps_taken"] == b["steps_taken"] == 16 and a["reason"] == b["reason"]
+    assert a["steps_taken"] == b["steps_taken"] == 40 and a["reason"] == b["reason"]
     for x, y in zip(a["history"], b["history"], strict=True):
         assert x["values"].keys() == y["values"].keys()
         for k in x["values"]:
