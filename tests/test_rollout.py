@@ -19,6 +19,9 @@ CART_POLE_OUTPUT = decoupled_output(CartPole())
 
 SHORT = {"simulation.duration": 2.0, "compensator.switch_on": 1.0}
 
+ROLLOUT = jax.jit(jaxftc.rollout)
+"""One jitted rollout for the module: a loop of the same shapes reuses its compiled program."""
+
 
 @pytest.fixture(scope="module")
 def short_loop():
@@ -27,7 +30,7 @@ def short_loop():
 
 @pytest.fixture(scope="module")
 def short_run(short_loop):
-    return jax.jit(jaxftc.rollout)(short_loop, jax.random.key(3))
+    return ROLLOUT(short_loop, jax.random.key(3))
 
 
 def test_trajectory_shapes_and_timing(short_loop, short_run):
@@ -80,10 +83,9 @@ def test_filter_replayed_alone_reproduces_the_in_loop_estimates(short_loop, shor
 def test_vmap_over_keys_equals_single_runs(short_loop):
     keys = jax.random.split(jax.random.key(0), 3)
     batched = jax.jit(jax.vmap(jaxftc.rollout_metrics, (None, 0)))(short_loop, keys)
-    single = jax.jit(jaxftc.rollout)  # the single run's program (short_run's)
-    for i in range(3):
+    for i in range(3):  # against single runs of short_run's program
         np.testing.assert_allclose(
-            batched.tracking_rmse[i], single(short_loop, keys[i])[1].tracking_rmse, rtol=1e-12
+            batched.tracking_rmse[i], ROLLOUT(short_loop, keys[i])[1].tracking_rmse, rtol=1e-12
         )
 
 
@@ -96,10 +98,9 @@ def test_vmap_over_a_parameter_and_over_compensators(short_loop):
 
     betas = jnp.array([3.0, 12.0, 40.0])
     batched = jax.jit(jax.vmap(run))(betas)
-    single = jax.jit(jaxftc.rollout)  # the single run's program (short_run's)
-    for b, value in zip(betas, batched, strict=True):
+    for b, value in zip(betas, batched, strict=True):  # against short_run's program
         f = short_loop.params.filter._replace(forgetting_factor=b)
-        one = single(short_loop.replace(filter=f), key)[1].friction_estimate_rmse
+        one = ROLLOUT(short_loop.replace(filter=f), key)[1].friction_estimate_rmse
         np.testing.assert_allclose(value, one, rtol=1e-12)
 
     selectors = jnp.stack(
@@ -152,10 +153,9 @@ class _AutodiffCartPole(CartPole):
 def test_the_closed_form_rates_change_no_number(short_loop):
     """The cart-pole's closed-form ``M1 = 1/(M+m)``, ``M2 = u/(M+m)`` in the rollout give the
     trajectory and metrics of the generic autodiff Lie derivatives, up to float64 rounding."""
-    run = jax.jit(jaxftc.rollout)
     key = jax.random.key(6)
-    closed = run(short_loop, key)
-    derived = run(short_loop.with_config(plant=_AutodiffCartPole()), key)
+    closed = ROLLOUT(short_loop, key)
+    derived = ROLLOUT(short_loop.with_config(plant=_AutodiffCartPole()), key)
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12), closed, derived
     )
@@ -180,10 +180,9 @@ def test_static_smoothing_choice_changes_no_number(smoothing):
         )
         loop = jaxftc.build(s)
         assert loop.config.smooth_friction is (smoothing > 0)
-        run = jax.jit(jaxftc.rollout)
         key = jax.random.key(5)
-        static = run(loop, key)
-        traced = run(loop.with_config(smooth_friction=None), key)
+        static = ROLLOUT(loop, key)
+        traced = ROLLOUT(loop.with_config(smooth_friction=None), key)
         jax.tree.map(
             lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12), static, traced
         )
@@ -213,8 +212,8 @@ def test_gradient_in_beta_lambda_equals_central_differences():
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     grad = np.asarray(value_and_grad(x0)[1])
     h = 1e-5
-    f = [[float(value_and_grad(x0 + s * h * e)[0]) for s in (1, -1)] for e in np.eye(2)]
-    fd = np.array([(up - down) / (2 * h) for up, down in f])
+    up_down = [(value_and_grad(x0 + h * e)[0], value_and_grad(x0 - h * e)[0]) for e in np.eye(2)]
+    fd = np.array([(up - down) / (2 * h) for up, down in up_down])
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
     assert np.all(np.abs(grad) > 0)
 
@@ -294,7 +293,7 @@ def test_sampled_loop_converges_to_the_continuous_time_loop():
         if sol is None:
             sol = _continuous_loop(loop, t_end)
             assert sol.success
-        traj, _ = jax.jit(jaxftc.rollout)(loop, jax.random.key(0))
+        traj, _ = ROLLOUT(loop, jax.random.key(0))
         ref = sol.sol(np.asarray(traj.time))
         err_x = np.max(np.abs(np.asarray(traj.state) - ref[:4].T) / np.array([0.1, 0.1, 0.01, 0.1]))
         err_f = np.max(np.abs(np.asarray(traj.friction_estimate) + ref[8]))
@@ -325,7 +324,7 @@ def test_diverging_run_is_frozen_and_flagged():
             "initial.state": [0, 0, 0.1, 0],
         }
     )
-    traj, m = jax.jit(jaxftc.rollout)(jaxftc.build(s), jax.random.key(0))
+    traj, m = ROLLOUT(jaxftc.build(s), jax.random.key(0))
     assert bool(m.diverged) and not bool(m.nonfinite)
     np.testing.assert_array_equal(traj.state[-1], traj.state[-2])
 
